@@ -1,0 +1,87 @@
+"""fdi: data-driven fault detection and isolation on top of any input/output dataset.
+
+Read in pipeline order: scaling -> regressors -> RBF network (K-means centres,
+p-nearest widths) -> trainers (RLS scan, gradients through the free-run rollout)
+-> dependent / independent models -> residuals and filters -> thresholds and
+detection -> classifier and isolation -> metrics.
+"""
+
+# --- models (scaling, RBF, K-means, RLS, regressors, dependent/independent, training, save/load)
+# (section owned by the models work; keep one `from ._x import name as name` per line)
+from ._scaling import MinMaxScaler as MinMaxScaler
+from ._scaling import fit_scaler as fit_scaler
+from ._regressors import DEFAULT_INPUT_COLUMNS as DEFAULT_INPUT_COLUMNS
+from ._regressors import DEFAULT_OUTPUT_COLUMNS as DEFAULT_OUTPUT_COLUMNS
+from ._regressors import RegressorSpec as RegressorSpec
+from ._regressors import build_regressors as build_regressors
+from ._regressors import stack_columns as stack_columns
+from ._rbf import RBFNetwork as RBFNetwork
+from ._rbf import rbf_from_centres as rbf_from_centres
+from ._kmeans import KMeansResult as KMeansResult
+from ._kmeans import kmeans as kmeans
+from ._kmeans import p_nearest_widths as p_nearest_widths
+from ._rls import RLSState as RLSState
+from ._rls import SqrtRLSState as SqrtRLSState
+from ._rls import rls_init as rls_init
+from ._rls import rls_update as rls_update
+from ._rls import fit_rls as fit_rls
+from ._narx import NARXModel as NARXModel
+from ._narx import init_narx as init_narx
+from ._narx import fit_narx_rls as fit_narx_rls
+from ._narx import predict_dependent as predict_dependent
+from ._narx import predict_independent as predict_independent
+from ._train_grad import simulation_loss as simulation_loss
+from ._train_grad import train_narx_grad as train_narx_grad
+from ._serialise import save_model as save_model
+from ._serialise import load_model as load_model
+
+# --- detection (residuals, filters, thresholds, isolation decision, metrics)
+# (section owned by the detection work; keep one `from ._x import name as name` per line)
+from ._labels import FAULT_CLASSES as FAULT_CLASSES
+from ._labels import N_CLASSES as N_CLASSES
+from ._labels import fault_index as fault_index
+from ._labels import fault_name as fault_name
+from ._labels import labels_from_names as labels_from_names
+from ._labels import names_from_labels as names_from_labels
+from ._residuals import residual as residual
+from ._residuals import low_pass_filter as low_pass_filter
+from ._residuals import residual_norm as residual_norm
+from ._residuals import Residuals as Residuals
+from ._residuals import compute_residuals as compute_residuals
+from ._thresholds import Thresholds as Thresholds
+from ._thresholds import paper_thresholds as paper_thresholds
+from ._thresholds import thresholds_from_fault_free as thresholds_from_fault_free
+from ._thresholds import Detection as Detection
+from ._thresholds import detect as detect
+from ._thresholds import band_exceedance as band_exceedance
+from ._cusum import Cusum as Cusum
+from ._cusum import cusum as cusum
+from ._isolation import PAPER_ISOLATION_THRESHOLD as PAPER_ISOLATION_THRESHOLD
+from ._isolation import Isolation as Isolation
+from ._isolation import isolate as isolate
+from ._isolation import decision_from_filtered as decision_from_filtered
+from ._metrics import grace_mask as grace_mask
+from ._metrics import scored_mask as scored_mask
+from ._metrics import DetectionCounts as DetectionCounts
+from ._metrics import detection_counts as detection_counts
+from ._metrics import detection_rates as detection_rates
+from ._metrics import per_class_tdr as per_class_tdr
+from ._metrics import Events as Events
+from ._metrics import find_events as find_events
+from ._metrics import EventMetrics as EventMetrics
+from ._metrics import event_metrics as event_metrics
+from ._metrics import confusion_counts as confusion_counts
+from ._metrics import normalise_confusion as normalise_confusion
+from ._metrics import confusion_matrix as confusion_matrix
+from ._metrics import isolation_counts as isolation_counts
+from ._metrics import isolation_accuracy as isolation_accuracy
+from ._metrics import ScenarioMetrics as ScenarioMetrics
+from ._metrics import scenario_metrics as scenario_metrics
+from ._metrics import RocCounts as RocCounts
+from ._metrics import roc_counts as roc_counts
+from ._metrics import roc_from_counts as roc_from_counts
+from ._metrics import roc_curve as roc_curve
+from ._metrics import roc_auc as roc_auc
+from ._metrics import tdr_at_far as tdr_at_far
+from ._metrics import minimum_detectable_fault as minimum_detectable_fault
+from ._metrics import summarise_scenario as summarise_scenario

@@ -1,0 +1,944 @@
+"""Scoring: the metrics of `shared/design/metrics.md`, per scenario, jit- and vmap-able.
+
+Protocol (how the words of metrics.md are made exact here):
+
+- A scenario has samples k = 0..N-1 at period dt, a per-sample alarm a(k) and true labels
+  l(k) in `FAULT_CLASSES` order (0 = `no_fault`). A *faulty* sample has l(k) != 0.
+- *Events* are the maximal runs of a constant non-zero label: [k_on, k_off). Two different
+  faults back to back are two events.
+- *Warm-up* W: samples k < W are not scored at all. Their alarms and decisions are ignored
+  (treated as 0 / `no_fault`), they count in no rate, no confusion matrix and no accuracy.
+  An event that starts in the warm-up is still an event; its alarms before W do not count
+  and its delays are still measured from its k_on. (Choose W below the first onset.)
+- *Grace* G: the fault-free samples k_off <= k < k_off + G after each event are not scored
+  as fault-free (not in the FAR, not in the confusion matrix). Faulty samples are never in
+  a grace window.
+- The *detection window* of an event is [k_on, k_off + G), clipped at N and at the onset of
+  the next event, so an alarm is credited to at most one event.
+- TDR, FAR, per-class TDR, confusion matrix and isolation accuracy are per sample; they are
+  NaN where their denominator is 0 (and None in `summarise_scenario`). Counts are returned
+  as well so that sweeps can pool them (sum over scenarios, then divide).
+- *Detected*: an (unignored) alarm in the detection window. *Detection delay*: (first such
+  alarm - k_on)·dt, NaN if not detected.
+- The isolation clauses of metrics.md speak of "the window" and of "the window's end"; both
+  are read as the *fault* window [k_on, k_off) (the grace window is left out: there the
+  fault is over and the decision is expected to return to `no_fault`, which must not
+  count against the isolation of the fault).
+- *Isolated*: over the alarmed samples of the fault window, the true class is the unique
+  most frequent decision (`no_fault` decisions, i.e. alarmed samples whose classifier
+  output is under the isolation threshold, count as a class; a tie is not isolated; an
+  event without alarmed samples in its fault window is not isolated).
+- *Isolation delay*: (k* - k_on)·dt with k* the first sample from which the decision is the
+  true class at every sample up to k_off - 1. NaN if the decision at k_off - 1 is not the
+  true class. It is defined independently of *isolated*.
+- ROC: the alarm is `score > threshold`; TDR and FAR as above at each threshold of a grid;
+  AUC by the trapezoid rule over the points sorted by FAR with the end points (0, 0) and
+  (1, 1) added; TDR at FAR = 1 % is the largest TDR among the grid points with FAR <= 1 %
+  (no interpolation: an operating point that exists).
+"""
+
+import math
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from ._labels import FAULT_CLASSES, N_CLASSES
+from ._residuals import _as_float, _check_nonneg_int, _check_range, _concrete
+
+DEFAULT_MAX_EVENTS: int = 16
+
+
+# ---------------------------------------------------------------- input checks
+# Public functions validate (ValueError on concrete bad input, `eqx.error_if` on traced
+# input) and then call a private compiled core: eager calls then cost one dispatch instead
+# of dozens of op-by-op ones, and under an outer `jit`/`vmap` the cores simply inline.
+
+_ANY_CLASS = np.iinfo(np.int32).max  # label check where the number of classes is irrelevant
+
+
+def _check_labels(labels, n_classes: int, name: str = "labels") -> Array:
+    labels = jnp.asarray(labels)
+    if labels.ndim != 1 or not jnp.issubdtype(labels.dtype, jnp.integer):
+        raise ValueError(
+            f"{name} must be a 1-D integer array (one class index per sample), got shape "
+            f"{labels.shape} and dtype {labels.dtype}"
+        )
+    conc = _concrete(labels)
+    if conc is not None and conc.size and (conc.min() < 0 or conc.max() >= n_classes):
+        raise ValueError(
+            f"{name} must be in 0..{n_classes - 1} (FAULT_CLASSES order), got values in "
+            f"{conc.min()}..{conc.max()}"
+        )
+    return labels
+
+
+def _check_per_sample(name, x, n: int) -> Array:
+    x = jnp.asarray(x)
+    if x.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},) like labels, got {x.shape}")
+    return x
+
+
+def _protocol(warmup, grace) -> tuple[Array, Array]:
+    warmup = jnp.asarray(_check_nonneg_int("warmup", warmup))
+    grace = jnp.asarray(_check_nonneg_int("grace", grace))
+    return warmup, grace
+
+
+def _check_dt(dt) -> Array:
+    return jnp.asarray(_check_range("dt", dt, 0.0, np.inf, low_closed=False, high_closed=False))
+
+
+def _ratio(num, den):
+    num = jnp.asarray(num, jnp.result_type(float))
+    return jnp.where(den > 0, num / jnp.maximum(den, 1), jnp.nan)
+
+
+# ---------------------------------------------------------------- masks
+
+
+def _grace(labels, grace):
+    k = jnp.arange(labels.shape[0])
+    # Index of the most recent faulty sample at or before k (-1 if none).
+    last_faulty = jax.lax.cummax(jnp.where(labels != 0, k, -1))
+    return (labels == 0) & (last_faulty >= 0) & (k - last_faulty <= grace)
+
+
+def _scored(labels, warmup, grace):
+    return (jnp.arange(labels.shape[0]) >= warmup) & ~_grace(labels, grace)
+
+
+def grace_mask(labels: ArrayLike, grace: int) -> Bool[Array, " n"]:
+    """Fault-free samples within `grace` samples after the end of a fault event.
+
+    **Arguments:**
+
+    - `labels`: true labels, shape `(N,)`.
+    - `grace`: G >= 0.
+
+    **Returns:**
+
+    Boolean, shape `(N,)`: True at k when l(k) = 0 and k_off <= k < k_off + G for some
+    event end k_off.
+    """
+    labels = _check_labels(labels, _ANY_CLASS)
+    _, grace = _protocol(0, grace)
+    return eqx.filter_jit(_grace)(labels, grace)
+
+
+def scored_mask(labels: ArrayLike, *, warmup: int = 0, grace: int = 0) -> Bool[Array, " n"]:
+    """The samples that are scored: not in the warm-up and not in a grace window.
+
+    **Arguments:**
+
+    - `labels`: true labels, shape `(N,)`.
+    - `warmup`: W >= 0, samples at the start left out.
+    - `grace`: G >= 0 (see `grace_mask`).
+
+    **Returns:**
+
+    Boolean, shape `(N,)`.
+    """
+    labels = _check_labels(labels, _ANY_CLASS)
+    warmup, grace = _protocol(warmup, grace)
+    return eqx.filter_jit(_scored)(labels, warmup, grace)
+
+
+# ---------------------------------------------------------------- detection rates
+
+
+class DetectionCounts(eqx.Module):
+    """Per-sample detection counts of one scenario (sum over scenarios to pool).
+
+    **Fields:**
+
+    - `n_faulty`: scored faulty samples; `n_detected`: those with an alarm.
+    - `n_fault_free`: scored fault-free samples; `n_false_alarms`: those with an alarm.
+    """
+
+    n_faulty: Int[Array, ""]
+    n_detected: Int[Array, ""]
+    n_fault_free: Int[Array, ""]
+    n_false_alarms: Int[Array, ""]
+
+    @property
+    def tdr(self) -> Float[Array, ""]:
+        """True detection rate, NaN without scored faulty samples."""
+        return _ratio(self.n_detected, self.n_faulty)
+
+    @property
+    def far(self) -> Float[Array, ""]:
+        """False alarm rate, NaN without scored fault-free samples."""
+        return _ratio(self.n_false_alarms, self.n_fault_free)
+
+
+def _detection_counts(alarm, labels, warmup, grace):
+    scored = _scored(labels, warmup, grace)
+    faulty = scored & (labels != 0)
+    free = scored & (labels == 0)
+    return DetectionCounts(
+        n_faulty=jnp.sum(faulty),
+        n_detected=jnp.sum(faulty & alarm),
+        n_fault_free=jnp.sum(free),
+        n_false_alarms=jnp.sum(free & alarm),
+    )
+
+
+def detection_counts(
+    alarm: ArrayLike, labels: ArrayLike, *, warmup: int = 0, grace: int = 0
+) -> DetectionCounts:
+    """The per-sample detection counts behind TDR and FAR.
+
+    **Arguments:**
+
+    - `alarm`: shape `(N,)`, the detector's alarm.
+    - `labels`: true labels, shape `(N,)`.
+    - `warmup`, `grace`: see the module docstring.
+
+    **Returns:**
+
+    A `DetectionCounts` (its `.tdr` and `.far` are the rates).
+    """
+    labels = _check_labels(labels, _ANY_CLASS)
+    alarm = _check_per_sample("alarm", alarm, labels.shape[0]).astype(bool)
+    warmup, grace = _protocol(warmup, grace)
+    return eqx.filter_jit(_detection_counts)(alarm, labels, warmup, grace)
+
+
+def detection_rates(
+    alarm: ArrayLike, labels: ArrayLike, *, warmup: int = 0, grace: int = 0
+) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    """True detection rate and false alarm rate, per sample (metrics.md).
+
+    **Arguments:**
+
+    - `alarm`, `labels`: shape `(N,)`.
+    - `warmup`, `grace`: see the module docstring.
+
+    **Returns:**
+
+    `(tdr, far)`, scalars; NaN where undefined.
+    """
+    c = detection_counts(alarm, labels, warmup=warmup, grace=grace)
+    return c.tdr, c.far
+
+
+def _per_class_tdr(alarm, labels, warmup, grace, n_classes):
+    scored = _scored(labels, warmup, grace)
+    onehot = jax.nn.one_hot(labels, n_classes, dtype=jnp.int32) * scored[:, None]
+    n = jnp.sum(onehot, axis=0)
+    hit = jnp.sum(onehot * alarm[:, None], axis=0)
+    return _ratio(hit, n).at[0].set(jnp.nan)
+
+
+def per_class_tdr(
+    alarm: ArrayLike,
+    labels: ArrayLike,
+    *,
+    warmup: int = 0,
+    grace: int = 0,
+    n_classes: int = N_CLASSES,
+) -> Float[Array, " n_classes"]:
+    """TDR per fault class: the alarmed fraction of the scored samples of each class.
+
+    **Returns:**
+
+    Shape `(n_classes,)`; entry 0 (`no_fault`) and absent classes are NaN.
+    """
+    labels = _check_labels(labels, n_classes)
+    alarm = _check_per_sample("alarm", alarm, labels.shape[0]).astype(bool)
+    warmup, grace = _protocol(warmup, grace)
+    return eqx.filter_jit(_per_class_tdr)(alarm, labels, warmup, grace, n_classes)
+
+
+# ---------------------------------------------------------------- events
+
+
+class Events(eqx.Module):
+    """The fault events of one scenario, padded to a fixed `max_events` (for jit/vmap).
+
+    **Fields:**
+
+    - `label`: the class of each event, shape `(max_events,)`; 0 in padding.
+    - `start`: k_on (first faulty sample), shape `(max_events,)`; N in padding.
+    - `stop`: k_off (one past the last faulty sample); N in padding.
+    - `valid`: True for real events.
+    - `count`: the number of real events.
+    """
+
+    label: Int[Array, " e"]
+    start: Int[Array, " e"]
+    stop: Int[Array, " e"]
+    valid: Bool[Array, " e"]
+    count: Int[Array, ""]
+
+
+def _find_events(labels, max_events):
+    n = labels.shape[0]
+    k = jnp.arange(n)
+    change = jnp.concatenate([jnp.ones((1,), bool), labels[1:] != labels[:-1]])
+    is_start = change & (labels != 0)
+    count = jnp.sum(is_start)
+    (start,) = jnp.nonzero(is_start, size=max_events, fill_value=n)
+    start = eqx.error_if(
+        start,
+        count > max_events,
+        f"the labels have more fault events than max_events={max_events}; raise it",
+    )
+    # Next run boundary strictly after k (N if none): the stop of a run starting at k.
+    next_change = jax.lax.cummin(jnp.where(change, k, n), reverse=True)
+    next_change = jnp.concatenate([next_change, jnp.full((2,), n, next_change.dtype)])
+    stop = next_change[start + 1]
+    label = jnp.concatenate([labels, jnp.zeros((1,), labels.dtype)])[start]
+    valid = jnp.arange(max_events) < count
+    return Events(label=label, start=start, stop=stop, valid=valid, count=count)
+
+
+def _check_max_events(max_events):
+    if isinstance(max_events, bool) or not isinstance(max_events, int) or max_events < 1:
+        raise ValueError(f"max_events must be a positive int, got {max_events!r}")
+
+
+def find_events(labels: ArrayLike, *, max_events: int = DEFAULT_MAX_EVENTS) -> Events:
+    """The maximal runs of a constant non-zero label.
+
+    **Arguments:**
+
+    - `labels`: true labels, shape `(N,)`.
+    - `max_events`: static size of the padded result.
+
+    **Returns:**
+
+    An `Events`, in time order.
+
+    **Raises:**
+
+    `ValueError` if `max_events < 1`; at run time (`eqx.error_if`) if the scenario has more
+    events than `max_events`.
+    """
+    labels = _check_labels(labels, _ANY_CLASS)
+    _check_max_events(max_events)
+    return eqx.filter_jit(_find_events)(labels, max_events)
+
+
+class EventMetrics(eqx.Module):
+    """Per-event detection and isolation results of one scenario (padded like `Events`).
+
+    **Fields:**
+
+    - `events`: the `Events`.
+    - `window_stop`: end (exclusive) of each detection window [k_on, window_stop).
+    - `detected`: shape `(max_events,)`; False in padding.
+    - `detection_delay`: seconds, NaN if not detected or padding.
+    - `isolated`: False in padding or without decisions (see the module docstring).
+    - `isolation_delay`: seconds, NaN if undefined, in padding or without decisions.
+    """
+
+    events: Events
+    window_stop: Int[Array, " e"]
+    detected: Bool[Array, " e"]
+    detection_delay: Float[Array, " e"]
+    isolated: Bool[Array, " e"]
+    isolation_delay: Float[Array, " e"]
+
+
+def _event_metrics(alarm, labels, dt, warmup, grace, decision, max_events, n_classes):
+    n = labels.shape[0]
+    ev = _find_events(labels, max_events)
+    k = jnp.arange(n)
+    live = k >= warmup
+    alarm = alarm & live
+    # First faulty sample at or after k (N if none): clips a window at the next event.
+    next_faulty = jax.lax.cummin(jnp.where(labels != 0, k, n), reverse=True)
+    next_faulty = jnp.concatenate([next_faulty, jnp.full((1,), n, next_faulty.dtype)])
+    window_stop = jnp.minimum(ev.stop + grace, next_faulty[ev.stop])
+    window_stop = jnp.where(ev.valid, window_stop, n)
+    in_window = (k[None, :] >= ev.start[:, None]) & (k[None, :] < window_stop[:, None])
+    hits = in_window & alarm[None, :]
+    detected = ev.valid & jnp.any(hits, axis=1)
+    first = jnp.argmax(hits, axis=1)
+    fdt = jnp.result_type(dt, float)
+    detection_delay = jnp.where(detected, (first - ev.start).astype(fdt) * dt, jnp.nan)
+
+    e = ev.start.shape[0]
+    if decision is None:
+        isolated = jnp.zeros((e,), bool)
+        isolation_delay = jnp.full((e,), jnp.nan, fdt)
+    else:
+        decision = jnp.where(live, decision, 0)
+        in_fault = (k[None, :] >= ev.start[:, None]) & (k[None, :] < ev.stop[:, None])
+        # Decision histogram over the alarmed samples of each fault window, (events, classes).
+        onehot = jax.nn.one_hot(decision, n_classes, dtype=fdt)
+        counts = (in_fault & alarm[None, :]).astype(fdt) @ onehot
+        true_count = jnp.take_along_axis(counts, ev.label[:, None], axis=1)[:, 0]
+        others = jnp.where(jax.nn.one_hot(ev.label, n_classes, dtype=bool), -1.0, counts)
+        isolated = ev.valid & (true_count > jnp.max(others, axis=1))
+        wrong = in_fault & (decision[None, :] != ev.label[:, None])
+        last_wrong = jnp.max(jnp.where(wrong, k[None, :], ev.start[:, None] - 1), axis=1)
+        k_star = last_wrong + 1
+        defined = ev.valid & (k_star < ev.stop)
+        isolation_delay = jnp.where(defined, (k_star - ev.start).astype(fdt) * dt, jnp.nan)
+    return EventMetrics(
+        events=ev,
+        window_stop=window_stop,
+        detected=detected,
+        detection_delay=detection_delay,
+        isolated=isolated,
+        isolation_delay=isolation_delay,
+    )
+
+
+def _check_scenario(alarm, labels, dt, warmup, grace, decision, n_classes):
+    labels = _check_labels(labels, n_classes)
+    n = labels.shape[0]
+    alarm = _check_per_sample("alarm", alarm, n).astype(bool)
+    dt = _check_dt(dt)
+    warmup, grace = _protocol(warmup, grace)
+    if decision is not None:
+        decision = _check_labels(_check_per_sample("decision", decision, n), n_classes, "decision")
+    return alarm, labels, dt, warmup, grace, decision
+
+
+def event_metrics(
+    alarm: ArrayLike,
+    labels: ArrayLike,
+    *,
+    dt: ArrayLike,
+    warmup: int = 0,
+    grace: int = 0,
+    decision: ArrayLike | None = None,
+    max_events: int = DEFAULT_MAX_EVENTS,
+    n_classes: int = N_CLASSES,
+) -> EventMetrics:
+    """Per event: detected, detection delay, isolated, isolation delay (metrics.md).
+
+    **Arguments:**
+
+    - `alarm`: shape `(N,)`, the detector's alarm.
+    - `labels`: true labels, shape `(N,)`.
+    - `dt`: the sample period, seconds, > 0.
+    - `warmup`, `grace`: see the module docstring.
+    - `decision`: the isolation decision per sample, shape `(N,)`; None skips isolation
+      (`isolated` all False, `isolation_delay` all NaN).
+    - `max_events`: static bound on the number of events.
+    - `n_classes`: the number of classes.
+
+    **Returns:**
+
+    An `EventMetrics`. Works under `jit` (`max_events`, `n_classes` static) and `vmap`.
+    """
+    _check_max_events(max_events)
+    args = _check_scenario(alarm, labels, dt, warmup, grace, decision, n_classes)
+    return eqx.filter_jit(_event_metrics)(*args, max_events, n_classes)
+
+
+# ---------------------------------------------------------------- isolation
+
+
+def _confusion_counts(decision, labels, warmup, grace, n_classes):
+    scored = _scored(labels, warmup, grace)
+    d = jax.nn.one_hot(decision, n_classes, dtype=jnp.int32) * scored[:, None]
+    t = jax.nn.one_hot(labels, n_classes, dtype=jnp.int32)
+    return d.T @ t
+
+
+def confusion_counts(
+    decision: ArrayLike,
+    labels: ArrayLike,
+    *,
+    warmup: int = 0,
+    grace: int = 0,
+    n_classes: int = N_CLASSES,
+) -> Int[Array, "n_classes n_classes"]:
+    """Counts[i, j] = number of scored samples with true class j decided as class i.
+
+    Scored: faulty samples after the warm-up and fault-free samples outside the warm-up
+    and the grace windows. Sum over scenarios, then `normalise_confusion`, to pool.
+    """
+    labels = _check_labels(labels, n_classes)
+    decision = _check_labels(
+        _check_per_sample("decision", decision, labels.shape[0]), n_classes, "decision"
+    )
+    warmup, grace = _protocol(warmup, grace)
+    return eqx.filter_jit(_confusion_counts)(decision, labels, warmup, grace, n_classes)
+
+
+def normalise_confusion(counts: ArrayLike) -> Float[Array, "n_classes n_classes"]:
+    """Column-normalise confusion counts (columns = true class sum to 1; empty ones NaN)."""
+    counts = jnp.asarray(counts)
+    return _ratio(counts, jnp.sum(counts, axis=0, keepdims=True))
+
+
+def confusion_matrix(
+    decision: ArrayLike,
+    labels: ArrayLike,
+    *,
+    warmup: int = 0,
+    grace: int = 0,
+    n_classes: int = N_CLASSES,
+) -> Float[Array, "n_classes n_classes"]:
+    """C[i, j] = fraction of scored samples of true class j decided as class i (metrics.md).
+
+    **Arguments:**
+
+    - `decision`: decided class per sample, shape `(N,)`.
+    - `labels`: true class per sample, shape `(N,)`.
+    - `warmup`, `grace`: see the module docstring.
+    - `n_classes`: 7 for `FAULT_CLASSES` (`no_fault` first).
+
+    **Returns:**
+
+    Shape `(n_classes, n_classes)`; each column sums to 1; columns of classes without
+    scored samples are NaN.
+    """
+    return normalise_confusion(
+        confusion_counts(decision, labels, warmup=warmup, grace=grace, n_classes=n_classes)
+    )
+
+
+def _isolation_counts(decision, alarm, labels, warmup, grace):
+    det = _scored(labels, warmup, grace) & (labels != 0) & alarm
+    return jnp.sum(det & (decision == labels)), jnp.sum(det)
+
+
+def isolation_counts(
+    decision: ArrayLike,
+    alarm: ArrayLike,
+    labels: ArrayLike,
+    *,
+    warmup: int = 0,
+    grace: int = 0,
+) -> tuple[Int[Array, ""], Int[Array, ""]]:
+    """`(correct, detected)`: scored faulty alarmed samples decided right, and all of them."""
+    labels = _check_labels(labels, _ANY_CLASS)
+    n = labels.shape[0]
+    alarm = _check_per_sample("alarm", alarm, n).astype(bool)
+    decision = _check_per_sample("decision", decision, n)
+    warmup, grace = _protocol(warmup, grace)
+    return eqx.filter_jit(_isolation_counts)(decision, alarm, labels, warmup, grace)
+
+
+def isolation_accuracy(
+    decision: ArrayLike,
+    alarm: ArrayLike,
+    labels: ArrayLike,
+    *,
+    warmup: int = 0,
+    grace: int = 0,
+) -> Float[Array, ""]:
+    """Fraction of detected (alarmed, scored) faulty samples decided as their true class.
+
+    **Returns:**
+
+    A scalar; NaN if no faulty sample was detected.
+    """
+    correct, detected = isolation_counts(decision, alarm, labels, warmup=warmup, grace=grace)
+    return _ratio(correct, detected)
+
+
+# ---------------------------------------------------------------- one scenario, all metrics
+
+
+class ScenarioMetrics(eqx.Module):
+    """All per-scenario metrics (arrays; NaN where undefined). Pool sweeps via the counts.
+
+    **Fields:**
+
+    - `counts`: `DetectionCounts`; `tdr`, `far`: the per-sample rates.
+    - `tdr_per_class`: shape `(n_classes,)`, NaN for `no_fault` and absent classes.
+    - `events`: `EventMetrics`.
+    - `confusion_counts`: `(n_classes, n_classes)` or None without decisions.
+    - `confusion`: the column-normalised matrix, or None.
+    - `isolation_correct`, `isolation_detected`: counts behind `isolation_accuracy`, or None.
+    - `isolation_accuracy`: scalar or None.
+    """
+
+    counts: DetectionCounts
+    tdr: Float[Array, ""]
+    far: Float[Array, ""]
+    tdr_per_class: Float[Array, " n_classes"]
+    events: EventMetrics
+    confusion_counts: Int[Array, "n_classes n_classes"] | None
+    confusion: Float[Array, "n_classes n_classes"] | None
+    isolation_correct: Int[Array, ""] | None
+    isolation_detected: Int[Array, ""] | None
+    isolation_accuracy: Float[Array, ""] | None
+
+
+def _scenario_metrics(alarm, labels, dt, warmup, grace, decision, max_events, n_classes):
+    counts = _detection_counts(alarm, labels, warmup, grace)
+    ev = _event_metrics(alarm, labels, dt, warmup, grace, decision, max_events, n_classes)
+    tdr_c = _per_class_tdr(alarm, labels, warmup, grace, n_classes)
+    if decision is None:
+        cc = conf = correct = det = acc = None
+    else:
+        cc = _confusion_counts(decision, labels, warmup, grace, n_classes)
+        conf = normalise_confusion(cc)
+        correct, det = _isolation_counts(decision, alarm, labels, warmup, grace)
+        acc = _ratio(correct, det)
+    return ScenarioMetrics(
+        counts=counts,
+        tdr=counts.tdr,
+        far=counts.far,
+        tdr_per_class=tdr_c,
+        events=ev,
+        confusion_counts=cc,
+        confusion=conf,
+        isolation_correct=correct,
+        isolation_detected=det,
+        isolation_accuracy=acc,
+    )
+
+
+def scenario_metrics(
+    alarm: ArrayLike,
+    labels: ArrayLike,
+    *,
+    dt: ArrayLike,
+    warmup: int = 0,
+    grace: int = 0,
+    decision: ArrayLike | None = None,
+    max_events: int = DEFAULT_MAX_EVENTS,
+    n_classes: int = N_CLASSES,
+) -> ScenarioMetrics:
+    """Every metric of metrics.md for one scenario, as arrays.
+
+    For sweeps: `jax.vmap(functools.partial(scenario_metrics, dt=0.1, warmup=W, grace=G))`
+    over `(alarm, labels, decision)` batches, under `jit` with `max_events` and `n_classes`
+    static.
+
+    **Arguments:**
+
+    - `alarm`, `labels`: shape `(N,)`.
+    - `dt`: sample period in seconds.
+    - `warmup`, `grace`: see the module docstring.
+    - `decision`: optional isolation decisions, shape `(N,)`.
+    - `max_events`, `n_classes`: static sizes.
+
+    **Returns:**
+
+    A `ScenarioMetrics`.
+    """
+    _check_max_events(max_events)
+    args = _check_scenario(alarm, labels, dt, warmup, grace, decision, n_classes)
+    return eqx.filter_jit(_scenario_metrics)(*args, max_events, n_classes)
+
+
+# ---------------------------------------------------------------- ROC
+
+
+class RocCounts(eqx.Module):
+    """Per-threshold detection counts of one scenario (sum over scenarios to pool).
+
+    **Fields:**
+
+    - `thresholds`: shape `(T,)`.
+    - `n_detected`: scored faulty samples with `score > threshold`, shape `(T,)`.
+    - `n_false_alarms`: scored fault-free samples with `score > threshold`, shape `(T,)`.
+    - `n_faulty`, `n_fault_free`: the denominators (scalars).
+    """
+
+    thresholds: Float[Array, " t"]
+    n_detected: Int[Array, " t"]
+    n_false_alarms: Int[Array, " t"]
+    n_faulty: Int[Array, ""]
+    n_fault_free: Int[Array, ""]
+
+
+def _roc_counts(score, labels, thresholds, warmup, grace):
+    scored = _scored(labels, warmup, grace)
+    faulty = scored & (labels != 0)
+    free = scored & (labels == 0)
+    over = score[None, :] > thresholds[:, None]
+    return RocCounts(
+        thresholds=thresholds,
+        n_detected=jnp.sum(over & faulty[None, :], axis=1),
+        n_false_alarms=jnp.sum(over & free[None, :], axis=1),
+        n_faulty=jnp.sum(faulty),
+        n_fault_free=jnp.sum(free),
+    )
+
+
+def roc_counts(
+    score: ArrayLike,
+    labels: ArrayLike,
+    thresholds: ArrayLike,
+    *,
+    warmup: int = 0,
+    grace: int = 0,
+) -> RocCounts:
+    """Detection counts of the alarm `score > threshold` at every threshold of a grid.
+
+    **Arguments:**
+
+    - `score`: a scalar detection statistic per sample, shape `(N,)` (e.g. ε of eq. 17,
+      `band_exceedance`, a CUSUM statistic).
+    - `labels`: true labels, shape `(N,)`.
+    - `thresholds`: the grid, shape `(T,)` (any order; ±inf allowed).
+    - `warmup`, `grace`: see the module docstring.
+
+    **Returns:**
+
+    A `RocCounts`. Works under `jit` and `vmap`.
+    """
+    labels = _check_labels(labels, _ANY_CLASS)
+    score = _as_float(_check_per_sample("score", score, labels.shape[0]))
+    thresholds = _as_float(thresholds)
+    if thresholds.ndim != 1:
+        raise ValueError(f"thresholds must be 1-D, got shape {thresholds.shape}")
+    warmup, grace = _protocol(warmup, grace)
+    return eqx.filter_jit(_roc_counts)(score, labels, thresholds, warmup, grace)
+
+
+def roc_from_counts(counts: RocCounts) -> tuple[Float[Array, " t"], Float[Array, " t"]]:
+    """`(far, tdr)` per threshold, pooling over any leading (scenario) axes of `counts`."""
+    nd = counts.n_detected.reshape(-1, counts.n_detected.shape[-1]).sum(0)
+    nf = counts.n_false_alarms.reshape(-1, counts.n_false_alarms.shape[-1]).sum(0)
+    return _ratio(nf, jnp.sum(counts.n_fault_free)), _ratio(nd, jnp.sum(counts.n_faulty))
+
+
+def roc_curve(
+    score: ArrayLike,
+    labels: ArrayLike,
+    thresholds: ArrayLike,
+    *,
+    warmup: int = 0,
+    grace: int = 0,
+) -> tuple[Float[Array, " t"], Float[Array, " t"]]:
+    """The ROC of one scenario: `(far, tdr)` at each threshold (alarm = score > threshold).
+
+    Pool several scenarios with `roc_from_counts(jax.vmap(roc_counts, ...)(...))`.
+    """
+    return roc_from_counts(roc_counts(score, labels, thresholds, warmup=warmup, grace=grace))
+
+
+def _roc_auc(far, tdr):
+    zero = jnp.zeros((1,), far.dtype)
+    one = jnp.ones((1,), far.dtype)
+    x = jnp.concatenate([zero, far, one])
+    y = jnp.concatenate([zero, tdr, one])
+    order = jnp.lexsort((y, x))
+    x, y = x[order], y[order]
+    return jnp.sum(0.5 * (x[1:] - x[:-1]) * (y[1:] + y[:-1]))
+
+
+def roc_auc(far: ArrayLike, tdr: ArrayLike) -> Float[Array, ""]:
+    """Area under an ROC given by points `(far, tdr)`.
+
+    The points are sorted by FAR (then TDR), the end points (0, 0) and (1, 1) are added,
+    and the trapezoid rule is applied. With a grid that contains every distinct score (and
+    ±inf) this equals `sklearn.metrics.roc_auc_score`. NaN points are not allowed (they
+    mean an empty class). Works under `jit`.
+    """
+    far = _as_float(far)
+    tdr = _as_float(tdr)
+    if far.shape != tdr.shape or far.ndim != 1:
+        raise ValueError(f"far and tdr must be 1-D of one shape, got {far.shape}, {tdr.shape}")
+    return eqx.filter_jit(_roc_auc)(far, tdr)
+
+
+def tdr_at_far(far: ArrayLike, tdr: ArrayLike, target: float = 0.01) -> Float[Array, ""]:
+    """The largest TDR among ROC points with FAR <= `target` (0 if none; no interpolation)."""
+    far = _as_float(far)
+    tdr = _as_float(tdr)
+    ok = far <= target
+    return jnp.max(jnp.where(ok, tdr, 0.0), initial=0.0)
+
+
+# ---------------------------------------------------------------- minimum detectable fault
+
+
+def minimum_detectable_fault(
+    magnitude: ArrayLike,
+    detected: ArrayLike,
+    far: ArrayLike,
+    *,
+    min_detected: float = 0.9,
+    max_far: float = 0.01,
+    monotone: bool = False,
+) -> float | None:
+    """The minimum detectable fault (metrics.md) of one fault type from a sweep's table.
+
+    Rows are scenarios of that fault type (all schedules and seeds). A scenario succeeds
+    when its event was detected and its own FAR is <= `max_far` (a NaN FAR fails). Rows are
+    grouped by |magnitude| (zero magnitudes, i.e. no fault, are ignored), and the MDF is the
+    smallest |f| whose success fraction is >= `min_detected`. With `monotone=True` every
+    larger magnitude must pass as well (guards against a lucky small magnitude).
+
+    **Arguments:**
+
+    - `magnitude`: shape `(S,)`, signed fault magnitudes.
+    - `detected`: shape `(S,)`, per-scenario event detected.
+    - `far`: shape `(S,)`, per-scenario false alarm rate.
+    - `min_detected`: in (0, 1], default 0.9; `max_far`: in [0, 1], default 0.01.
+
+    **Returns:**
+
+    The MDF as a float, or None if no magnitude qualifies. (NumPy; not for `jit`.)
+    """
+    mag = np.abs(np.asarray(magnitude, dtype=float))
+    det = np.asarray(detected, dtype=bool)
+    far = np.asarray(far, dtype=float)
+    if not (mag.ndim == 1 and mag.shape == det.shape == far.shape):
+        raise ValueError(
+            f"magnitude, detected and far must be 1-D of one shape, got {mag.shape}, "
+            f"{det.shape}, {far.shape}"
+        )
+    _check_range("min_detected", min_detected, 0.0, 1.0, low_closed=False, high_closed=True)
+    _check_range("max_far", max_far, 0.0, 1.0, low_closed=True, high_closed=True)
+    ok = det & (far <= max_far)  # NaN <= x is False
+    levels = np.unique(mag[mag > 0])
+    passes = np.array([ok[mag == m].mean() >= min_detected for m in levels], dtype=bool)
+    if monotone:
+        passes = np.flip(np.logical_and.accumulate(np.flip(passes)))
+    return float(levels[passes][0]) if passes.any() else None
+
+
+# ---------------------------------------------------------------- JSON-ready summary
+
+
+def _num(x) -> float | None:
+    x = float(x)
+    return None if math.isnan(x) else x
+
+
+def _mean_or_none(xs: list[float | None]) -> float | None:
+    vals = [x for x in xs if x is not None]
+    return float(np.mean(vals)) if vals else None
+
+
+def summarise_scenario(
+    alarm: ArrayLike,
+    labels: ArrayLike,
+    *,
+    dt: float,
+    warmup: int = 0,
+    grace: int = 0,
+    decision: ArrayLike | None = None,
+    class_names: tuple[str, ...] = FAULT_CLASSES,
+) -> dict[str, Any]:
+    """A JSON-ready summary of one scenario, keyed by fault name (the `metrics.json` shape).
+
+    Shape of the result (floats; None where undefined, e.g. the delay of a missed fault)::
+
+        {"protocol": {"n_samples", "dt_s", "warmup_samples", "grace_samples", "rates",
+                      "events"},
+         "detection": {"true_detection_rate", "false_alarm_rate", "n_scored_faulty",
+                       "n_scored_fault_free",
+                       "per_fault": {NAME: {"detected", "delay_s", "tdr", "n_events",
+                                            "events": [{"start_sample", "stop_sample",
+                                                        "detected", "delay_s"}]}}},
+         "isolation": {"labels", "confusion", "accuracy",          # only with `decision`
+                       "per_fault": {NAME: {"isolated", "delay_s", "events": [...]}}}}
+
+    `per_fault` holds the faults that occur in the scenario. With several events of one
+    fault, "detected"/"isolated" mean every event was, and "delay_s" is the mean over the
+    events where it is defined (each event is listed under "events").
+
+    **Arguments:**
+
+    - `alarm`, `labels`, `dt`, `warmup`, `grace`, `decision`: as for `scenario_metrics`.
+    - `class_names`: the names of the classes, index order (default `FAULT_CLASSES`).
+
+    **Returns:**
+
+    A dict of plain Python values.
+    """
+    n_classes = len(class_names)
+    labels_np = np.asarray(labels)
+    lab = _check_labels(labels_np, n_classes)
+    n_events = int(np.sum((labels_np != 0) & np.r_[True, labels_np[1:] != labels_np[:-1]]))
+    m = scenario_metrics(
+        alarm,
+        lab,
+        dt=dt,
+        warmup=warmup,
+        grace=grace,
+        decision=decision,
+        max_events=max(n_events, 1),
+        n_classes=n_classes,
+    )
+    m = jax.tree.map(np.asarray, m)
+    ev = m.events
+    per_event = []
+    for i in range(n_events):
+        per_event.append(
+            {
+                "fault": class_names[int(ev.events.label[i])],
+                "start_sample": int(ev.events.start[i]),
+                "stop_sample": int(ev.events.stop[i]),
+                "detected": bool(ev.detected[i]),
+                "detection_delay_s": _num(ev.detection_delay[i]),
+                "isolated": bool(ev.isolated[i]),
+                "isolation_delay_s": _num(ev.isolation_delay[i]),
+            }
+        )
+    det_pf: dict[str, Any] = {}
+    iso_pf: dict[str, Any] = {}
+    for c in range(1, n_classes):
+        name = class_names[c]
+        mine = [e for e in per_event if e["fault"] == name]
+        if not mine:
+            continue
+        det_pf[name] = {
+            "detected": all(e["detected"] for e in mine),
+            "delay_s": _mean_or_none([e["detection_delay_s"] for e in mine]),
+            "tdr": _num(m.tdr_per_class[c]),
+            "n_events": len(mine),
+            "events": [
+                {
+                    "start_sample": e["start_sample"],
+                    "stop_sample": e["stop_sample"],
+                    "detected": e["detected"],
+                    "delay_s": e["detection_delay_s"],
+                }
+                for e in mine
+            ],
+        }
+        iso_pf[name] = {
+            "isolated": all(e["isolated"] for e in mine),
+            "delay_s": _mean_or_none([e["isolation_delay_s"] for e in mine]),
+            "events": [
+                {
+                    "start_sample": e["start_sample"],
+                    "stop_sample": e["stop_sample"],
+                    "isolated": e["isolated"],
+                    "delay_s": e["isolation_delay_s"],
+                }
+                for e in mine
+            ],
+        }
+    out: dict[str, Any] = {
+        "protocol": {
+            "n_samples": int(labels_np.shape[0]),
+            "dt_s": float(dt),
+            "warmup_samples": int(warmup),
+            "grace_samples": int(grace),
+            "rates": "per sample; TDR over scored faulty samples, FAR over scored fault-free "
+            "samples (not in the warm-up, not in a grace window after a fault)",
+            "events": "per event: detected = an alarm in [k_on, k_off + grace) (clipped at "
+            "the next event), delay = first alarm - k_on; isolated = the true class is the "
+            "unique most frequent decision over the alarmed samples of [k_on, k_off), "
+            "isolation delay = first sample from which the decision stays the true class "
+            "to k_off - 1",
+        },
+        "detection": {
+            "true_detection_rate": _num(m.tdr),
+            "false_alarm_rate": _num(m.far),
+            "n_scored_faulty": int(m.counts.n_faulty),
+            "n_scored_fault_free": int(m.counts.n_fault_free),
+            "per_fault": det_pf,
+        },
+    }
+    if decision is not None:
+        out["isolation"] = {
+            "labels": list(class_names),
+            "confusion": [[_num(v) for v in row] for row in m.confusion],
+            "accuracy": _num(m.isolation_accuracy),
+            "per_fault": iso_pf,
+        }
+    return out

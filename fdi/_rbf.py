@@ -1,0 +1,152 @@
+"""The Gaussian RBF network of the paper's section 4 (eqs. 12-13), acting on one sample."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from ._scaling import _is_concrete
+
+
+def _check_widths_concrete(widths: Array, n_hidden: int) -> None:
+    if widths.ndim not in (0, 1) or (widths.ndim == 1 and widths.shape[0] != n_hidden):
+        raise ValueError(
+            f"`widths` must be a scalar (one shared width) or of shape ({n_hidden},) "
+            f"(one per hidden unit); got shape {widths.shape}."
+        )
+    if _is_concrete(widths):
+        w = np.asarray(widths)
+        if not np.all(np.isfinite(w) & (w > 0)):
+            raise ValueError(
+                f"`widths` must be finite and > 0 (allowed range (0, inf)); got "
+                f"min {float(np.min(w)):.6g}."
+            )
+
+
+class RBFNetwork(eqx.Module):
+    """Gaussian radial basis function network, one sample in, one sample out.
+
+    φ_i(x) = exp(−‖x − c_i‖² / σ_i²),   y = W φ + b   (paper eqs. 13 and 12).
+
+    The paper's eq. 13 prints exp(+‖x − c‖²/σ²); that grows without bound away from the
+    centres, so the decaying (usual Gaussian) form is used here.
+
+    Acts on one sample `x` of shape (d,); `jax.vmap` it for a batch. All four fields are
+    arrays, so new values (trained weights, other widths) do not recompile, and `grad`
+    with respect to any of them works.
+    """
+
+    centres: Float[Array, "H d"] = eqx.field(converter=jnp.asarray)
+    """Centre c_i of each hidden unit, in the (scaled) input space."""
+    widths: Float[Array, " *H"] = eqx.field(converter=jnp.asarray)
+    """σ: a scalar shared by all units (the paper's choice), or one per unit, shape (H,);
+    in the input space's unit; must be > 0."""
+    weights: Float[Array, "m H"] = eqx.field(converter=jnp.asarray)
+    """Output weights W (eq. 12)."""
+    bias: Float[Array, " m"] = eqx.field(converter=jnp.asarray)
+    """Output bias b (eq. 12)."""
+
+    def __check_init__(self):
+        if self.centres.ndim != 2:
+            raise ValueError(f"`centres` must have shape (H, d); got {self.centres.shape}.")
+        n_hidden = self.centres.shape[0]
+        _check_widths_concrete(self.widths, n_hidden)
+        if self.weights.ndim != 2 or self.weights.shape[1] != n_hidden:
+            raise ValueError(
+                f"`weights` must have shape (m, {n_hidden}); got {self.weights.shape}."
+            )
+        if self.bias.shape != (self.weights.shape[0],):
+            raise ValueError(
+                f"`bias` must have shape ({self.weights.shape[0]},); got {self.bias.shape}."
+            )
+
+    @property
+    def n_hidden(self) -> int:
+        return self.centres.shape[0]
+
+    @property
+    def n_inputs(self) -> int:
+        return self.centres.shape[1]
+
+    @property
+    def n_outputs(self) -> int:
+        return self.weights.shape[0]
+
+    def checked(self) -> RBFNetwork:
+        """This network with an `eqx.error_if` on its widths (for traced widths, where the
+        construction-time check cannot see values). Call once outside a loop, then use the
+        result inside it."""
+        widths = eqx.error_if(
+            self.widths, ~jnp.all(self.widths > 0), "`widths` must be > 0 (range (0, inf))."
+        )
+        return eqx.tree_at(lambda n: n.widths, self, widths)
+
+    def _features(self, x: Float[Array, " d"]) -> Float[Array, " H"]:
+        # Squared distance as a sum of squared differences: no cancellation, and a smooth
+        # gradient at x = c_i (no sqrt).
+        d2 = jnp.sum((x[None, :] - self.centres) ** 2, axis=-1)
+        return jnp.exp(-d2 / self.widths**2)
+
+    def features(self, x: Float[ArrayLike, " d"], *, with_bias: bool = False) -> Float[Array, " H"]:
+        """The hidden-layer activations φ(x).
+
+        **Arguments:**
+
+        - `x`: one input sample, shape (d,).
+        - `with_bias`: append a trailing 1, giving the (H + 1,) regressor [φ; 1] that RLS
+          uses to fit W and b together.
+
+        **Returns:** φ, shape (H,) (or (H + 1,) with `with_bias`).
+        """
+        x = jnp.asarray(x)
+        if x.shape != (self.n_inputs,):
+            raise ValueError(f"`x` must have shape ({self.n_inputs},); got {x.shape}.")
+        phi = self.checked()._features(x)
+        if with_bias:
+            phi = jnp.concatenate([phi, jnp.ones((1,), phi.dtype)])
+        return phi
+
+    def _apply(self, x: Float[Array, " d"]) -> Float[Array, " m"]:
+        return self.weights @ self._features(x) + self.bias
+
+    def __call__(self, x: Float[ArrayLike, " d"]) -> Float[Array, " m"]:
+        """**Arguments:** `x`, one input sample, shape (d,).
+
+        **Returns:** y = W φ(x) + b, shape (m,).
+        """
+        x = jnp.asarray(x)
+        if x.shape != (self.n_inputs,):
+            raise ValueError(f"`x` must have shape ({self.n_inputs},); got {x.shape}.")
+        return self.checked()._apply(x)
+
+
+def rbf_from_centres(
+    centres: Float[ArrayLike, "H d"],
+    widths: Float[ArrayLike, " *H"],
+    n_outputs: int,
+    *,
+    dtype=None,
+) -> RBFNetwork:
+    """An [`RBFNetwork`][] with the given centres and widths and zero weights and bias.
+
+    **Arguments:**
+
+    - `centres`: (H, d).
+    - `widths`: scalar or (H,), > 0.
+    - `n_outputs`: m ≥ 1.
+    - `dtype`: of the weights (default: that of `centres`).
+
+    **Returns:** the network.
+    """
+    centres = jnp.asarray(centres)
+    if n_outputs < 1:
+        raise ValueError(f"`n_outputs` must be >= 1; got {n_outputs}.")
+    dtype = centres.dtype if dtype is None else dtype
+    return RBFNetwork(
+        centres,
+        jnp.asarray(widths, dtype),
+        jnp.zeros((n_outputs, centres.shape[0]), dtype),
+        jnp.zeros((n_outputs,), dtype),
+    )

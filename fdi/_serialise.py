@@ -1,0 +1,216 @@
+"""Saving and loading models: Equinox leaf serialisation plus a small JSON side-car.
+
+`save_model("m.eqx", model, hyper)` writes two files:
+
+- `m.eqx`: the array leaves (`eqx.tree_serialise_leaves`, NumPy's `.npy` format; no pickle);
+- `m.eqx.json`: format name and version, the model kind, dtype and shapes (enough to
+  rebuild the pytree skeleton), the lags, the scaling (also readable by humans), the
+  user's hyper-parameters, and the SHA-256 of the leaf file (so a mismatched pair is
+  caught).
+
+Each file is written to a temporary file in the same folder and moved into place with
+`os.replace` (atomic on POSIX and Windows), the leaves first: a reader never sees a
+half-written file, and a side-car only exists once its leaves do.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._narx import NARXModel
+from ._rbf import RBFNetwork
+from ._regressors import RegressorSpec
+from ._scaling import MinMaxScaler
+
+FORMAT_NAME = "mvem-fdi-model"
+FORMAT_VERSION = 1
+
+
+def _sidecar(path: Path) -> Path:
+    return path.with_name(path.name + ".json")
+
+
+def _atomic_write(path: Path, write) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def _rbf_structure(net: RBFNetwork) -> dict:
+    return {
+        "hidden": net.n_hidden,
+        "n_regressors": net.n_inputs,
+        "n_outputs": net.n_outputs,
+        "widths_shape": list(net.widths.shape),
+    }
+
+
+def _rbf_like(s: dict, dtype) -> RBFNetwork:
+    h, d, m = s["hidden"], s["n_regressors"], s["n_outputs"]
+    return RBFNetwork(
+        jnp.zeros((h, d), dtype),
+        jnp.ones(tuple(s["widths_shape"]), dtype),
+        jnp.zeros((m, h), dtype),
+        jnp.zeros((m,), dtype),
+    )
+
+
+def _scaler_like(n: int, dtype) -> MinMaxScaler:
+    return MinMaxScaler(jnp.zeros((n,), dtype), jnp.zeros((n,), dtype))
+
+
+def _describe(model) -> tuple[str, dict, dict]:
+    if isinstance(model, NARXModel):
+        structure = _rbf_structure(model.net) | {
+            "n_inputs": model.n_inputs,
+            "input_lags": list(model.spec.input_lags),
+            "output_lags": list(model.spec.output_lags),
+        }
+        scaling = {
+            "u_lo": np.asarray(model.u_scaler.lo).tolist(),
+            "u_hi": np.asarray(model.u_scaler.hi).tolist(),
+            "y_lo": np.asarray(model.y_scaler.lo).tolist(),
+            "y_hi": np.asarray(model.y_scaler.hi).tolist(),
+        }
+        return "NARXModel", structure, scaling
+    if isinstance(model, RBFNetwork):
+        return "RBFNetwork", _rbf_structure(model), {}
+    if isinstance(model, MinMaxScaler):
+        return (
+            "MinMaxScaler",
+            {"n": int(model.lo.shape[0])},
+            {
+                "lo": np.asarray(model.lo).tolist(),
+                "hi": np.asarray(model.hi).tolist(),
+            },
+        )
+    raise ValueError(
+        f"`model` must be a NARXModel, RBFNetwork or MinMaxScaler; got {type(model).__name__}."
+    )
+
+
+def _like(kind: str, s: dict, dtype):
+    if kind == "NARXModel":
+        spec = RegressorSpec(tuple(s["input_lags"]), tuple(s["output_lags"]))
+        return NARXModel(
+            _rbf_like(s, dtype),
+            _scaler_like(s["n_inputs"], dtype),
+            _scaler_like(s["n_outputs"], dtype),
+            spec,
+        )
+    if kind == "RBFNetwork":
+        return _rbf_like(s, dtype)
+    if kind == "MinMaxScaler":
+        return _scaler_like(s["n"], dtype)
+    raise ValueError(f"saved model has unknown kind {kind!r}.")
+
+
+def save_model(path: str | os.PathLike, model, hyper: dict[str, Any] | None = None) -> Path:
+    """Save `model` to `path` (leaves) and `path + ".json"` (side-car), atomically.
+
+    **Arguments:**
+
+    - `path`: the leaf file, e.g. `"model.eqx"`; its folder must exist.
+    - `model`: a [`NARXModel`][], [`RBFNetwork`][] or [`MinMaxScaler`][] with concrete
+      arrays of one floating dtype.
+    - `hyper`: JSON-serialisable hyper-parameters to keep with it (hidden units, μ, the
+      training seed, …).
+
+    **Returns:** the path of the leaf file.
+    """
+    path = Path(path)
+    hyper = {} if hyper is None else dict(hyper)
+    try:
+        json.dumps(hyper)
+    except TypeError as e:
+        raise ValueError(f"`hyper` must be JSON-serialisable: {e}") from None
+    kind, structure, scaling = _describe(model)
+    dtypes = {str(x.dtype) for x in jax.tree_util.tree_leaves(model)}
+    if len(dtypes) != 1:
+        raise ValueError(f"`model` must have one dtype throughout; has {sorted(dtypes)}.")
+    if not path.parent.is_dir():
+        raise FileNotFoundError(f"folder {str(path.parent)!r} for `path` does not exist.")
+
+    _atomic_write(path, lambda f: eqx.tree_serialise_leaves(f, model))
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    meta = {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "kind": kind,
+        "dtype": dtypes.pop(),
+        "structure": structure,
+        "scaling": scaling,
+        "hyper": hyper,
+        "leaves_file": path.name,
+        "leaves_sha256": digest,
+    }
+    text = json.dumps(meta, indent=2, allow_nan=False).encode()
+    _atomic_write(_sidecar(path), lambda f: f.write(text))
+    return path
+
+
+def load_model(path: str | os.PathLike):
+    """Load a model written by [`save_model`][], bit for bit.
+
+    **Arguments:**
+
+    - `path`: the leaf file given to [`save_model`][].
+
+    **Returns:** `(model, hyper)`. Raises FileNotFoundError naming the missing file, and
+    ValueError for another format, an incompatible format version, a leaf file that does
+    not match its side-car, or a float64 model in a process without x64 enabled (it
+    would be silently rounded to float32).
+    """
+    path = Path(path)
+    side = _sidecar(path)
+    for p, what in ((path, "leaf file"), (side, "JSON side-car")):
+        if not p.is_file():
+            raise FileNotFoundError(
+                f"no saved model at {str(path)!r}: {what} {str(p)!r} is missing."
+            )
+    try:
+        meta = json.loads(side.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"side-car {str(side)!r} is not valid JSON: {e}") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
+        raise ValueError(f"{str(side)!r} is not a {FORMAT_NAME} side-car.")
+    version = meta.get("format_version")
+    if version != FORMAT_VERSION:
+        raise ValueError(
+            f"{str(path)!r} has format version {version!r}; this library reads version "
+            f"{FORMAT_VERSION} only. Re-save the model with a matching mvem-fdi."
+        )
+    data = path.read_bytes()
+    if hashlib.sha256(data).hexdigest() != meta.get("leaves_sha256"):
+        raise ValueError(
+            f"leaf file {str(path)!r} does not match its side-car (SHA-256 differs): the "
+            "pair was mixed up or one was modified."
+        )
+    dtype = jnp.dtype(meta["dtype"])
+    if dtype == jnp.float64 and jnp.result_type(float) != jnp.float64:
+        raise ValueError(
+            f"{str(path)!r} holds a float64 model; enable float64 before loading "
+            '(jax.config.update("jax_enable_x64", True)) or it would lose precision.'
+        )
+    like = _like(meta["kind"], meta["structure"], dtype)
+    model = eqx.tree_deserialise_leaves(io.BytesIO(data), like)
+    return model, meta["hyper"]

@@ -1,0 +1,64 @@
+"""mvem_jax: the Hendricks mean value engine model and its control loop, in JAX.
+
+Read in pipeline order: parameters and state -> sub-models -> vector field ->
+faults and sensors -> steady states -> integration of one sample -> open-loop
+simulation -> feed-forward table, PID, throttle schedules -> closed loop -> files.
+Library code never flips JAX's global config: float64 is the caller's choice.
+"""
+
+from ._params import PARAM_NAMES as PARAM_NAMES
+from ._params import EngineParams as EngineParams
+from ._params import replace_params as replace_params
+from ._state import EngineState as EngineState
+from ._state import Inputs as Inputs
+from ._state import ModelOptions as ModelOptions
+from . import _submodels as submodels  # noqa: E402  (one function per physical term)
+from ._vector_field import Flows as Flows
+from ._vector_field import flows as flows
+from ._vector_field import vector_field as vector_field
+from ._faults import FAULT_NAMES as FAULT_NAMES
+from ._faults import PAPER_MAGNITUDES as PAPER_MAGNITUDES
+from ._faults import FaultSet as FaultSet
+from ._faults import fault_index as fault_index
+from ._faults import make_faults as make_faults
+from ._faults import no_faults as no_faults
+from ._measurement import OUTPUT_NAMES as OUTPUT_NAMES
+from ._measurement import OUTPUT_UNITS as OUTPUT_UNITS
+from ._measurement import measure as measure
+from ._measurement import true_outputs as true_outputs
+from ._steady import SteadyState as SteadyState
+from ._steady import steady_state as steady_state
+from ._integrate import ACCURATE as ACCURATE
+from ._integrate import FusedRK4 as FusedRK4
+from ._integrate import Integrator as Integrator
+from ._integrate import integrate_sample as integrate_sample
+from ._trajectory import Trajectory as Trajectory
+from ._simulate import simulate as simulate
+from ._feedforward import PAPER_TABLE2_FUEL as PAPER_TABLE2_FUEL
+from ._feedforward import TABLE_ANGLES_DEG as TABLE_ANGLES_DEG
+from ._feedforward import FeedForwardTable as FeedForwardTable
+from ._feedforward import calibrate_feedforward as calibrate_feedforward
+from ._feedforward import paper_table as paper_table
+from ._pid import PAPER_GAINS as PAPER_GAINS
+from ._pid import PIDGains as PIDGains
+from ._pid import PIDTerms as PIDTerms
+from ._pid import pid_init as pid_init
+from ._pid import pid_update as pid_update
+from ._schedules import Schedule as Schedule
+from ._schedules import from_trace as from_trace
+from ._schedules import make_schedule as make_schedule
+from ._schedules import prbs as prbs
+from ._schedules import random_amplitude_sequence as random_amplitude_sequence
+from ._schedules import staircase as staircase
+from ._tuning import fopdt_step_fit as fopdt_step_fit
+from ._tuning import tune_pid as tune_pid
+from ._closed_loop import Controller as Controller
+from ._closed_loop import default_controller as default_controller
+from ._closed_loop import simulate_closed_loop as simulate_closed_loop
+from ._io import atomic_write as atomic_write
+from ._io import read_dataset as read_dataset
+from ._io import read_inputs_csv as read_inputs_csv
+from ._io import write_dataset as write_dataset
+from ._io import write_json as write_json
+
+__version__ = "0.1.0"

@@ -1,0 +1,61 @@
+"""Input validation shared by the public entry points.
+
+Concrete values fail before tracing with a `ValueError` naming the argument and the
+allowed range; traced values fail inside `jit` through `eqx.error_if` (whose return
+value the caller must use, or the check is dropped).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+THROTTLE_RANGE_DEG = (15.0, 90.0)
+
+
+def is_traced(x) -> bool:
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(x))
+
+
+def check_range(x, name: str, lo=None, hi=None, *, lo_open=False, unit=""):
+    """Check that every element of `x` is finite and within [lo, hi] (or (lo, hi])."""
+    rng = f"{'(' if lo_open else '['}{lo if lo is not None else '-inf'}, " \
+          f"{hi if hi is not None else 'inf'}]{(' ' + unit) if unit else ''}"
+    if is_traced(x):
+        x = jnp.asarray(x)
+        bad = ~jnp.isfinite(x)
+        if lo is not None:
+            bad = bad | ((x <= lo) if lo_open else (x < lo))
+        if hi is not None:
+            bad = bad | (x > hi)
+        return eqx.error_if(x, jnp.any(bad), f"{name} must be finite and in {rng}")
+    a = np.asarray(x, dtype=float)
+    bad = ~np.isfinite(a)
+    if lo is not None:
+        bad |= (a <= lo) if lo_open else (a < lo)
+    if hi is not None:
+        bad |= a > hi
+    if np.any(bad):
+        idx = np.flatnonzero(bad.reshape(-1))[:5]
+        vals = a.reshape(-1)[idx]
+        where = f" at index {idx.tolist()}" if a.ndim else ""
+        raise ValueError(f"{name} must be finite and in {rng}; got {vals.tolist()}{where}")
+    return x
+
+
+def check_throttle(x, name: str = "throttle_deg"):
+    return check_range(x, name, *THROTTLE_RANGE_DEG, unit="deg")
+
+
+def check_fuel(x, name: str = "fuel_kg_s"):
+    return check_range(x, name, 0.0, None, unit="kg/s")
+
+
+def check_dt(dt, name: str = "dt"):
+    if is_traced(dt):
+        raise ValueError(f"{name} must be a concrete Python float (it fixes the step count)")
+    if not np.isfinite(dt) or dt <= 0:
+        raise ValueError(f"{name} must be finite and > 0 s, got {dt}")
+    return float(dt)

@@ -1,0 +1,148 @@
+"""The closed loop: feed-forward table + discrete PID on the measured AFR (paper
+section 3, Fig. 5), one scenario per call, a `lax.scan` over controller samples.
+
+At each sample t_k the ECU reads the sensors (faulty, noisy), computes
+fuel_k = max(FF(α_k) + excitation_k + PID_k, 0), and holds it with α_k over
+[t_k, t_k + dt) while Diffrax integrates the MVEM.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ._checks import check_dt, check_throttle, is_traced
+from ._faults import FaultSet, check_faults, no_faults
+from ._feedforward import FeedForwardTable, calibrate_feedforward
+from ._integrate import Integrator
+from ._params import EngineParams
+from ._pid import PAPER_GAINS, PIDGains, pid_init, pid_update
+from ._simulate import advance, check_trace_lengths, observe
+from ._state import EngineState, Inputs, ModelOptions
+from ._steady import steady_state
+from ._trajectory import Trajectory, all_finite, fault_label
+
+STARTS = ("steady", "empty_film")
+
+
+class Controller(eqx.Module):
+    """The ECU: a feed-forward table plus the PID on the AFR error.
+
+    **Fields:**
+    - `table`: `FeedForwardTable` (throttle → fuel).
+    - `gains`: `PIDGains` (default the paper's eq. 11).
+    - `feedback`: False runs feed-forward only (PID output 0); static.
+    """
+
+    table: FeedForwardTable
+    gains: PIDGains = PAPER_GAINS
+    feedback: bool = eqx.field(default=True, static=True)
+
+
+def default_controller(params: EngineParams | None = None, gains: PIDGains = PAPER_GAINS,
+                       options: ModelOptions = ModelOptions()) -> Controller:
+    """The model-calibrated table (AFR 14.7 at 20, 25, …, 60°) with `gains`."""
+    return Controller(calibrate_feedforward(params, options=options), gains)
+
+
+def simulate_closed_loop(
+    params: EngineParams,
+    controller: Controller,
+    throttle_deg,
+    *,
+    fuel_offset_kg_s=None,
+    dt: float = 0.1,
+    t0: float = 0.0,
+    faults: FaultSet | None = None,
+    start: str = "steady",
+    y0: EngineState | None = None,
+    options: ModelOptions = ModelOptions(),
+    integrator: Integrator = Integrator(),
+    noise=0.0,
+    key=None,
+) -> Trajectory:
+    """One closed-loop scenario.
+
+    **Arguments:**
+    - `params`, `controller`: the engine and the ECU.
+    - `throttle_deg` (N,) [deg]: the throttle schedule, in [15, 90].
+    - `fuel_offset_kg_s` (N,) [kg/s]: excitation added to the fuel command before the
+      clamp (e.g. a PRBS); default 0.
+    - `dt` [s]: controller sample period (a Python float).
+    - `faults`: `FaultSet`; several faults may be active at once.
+    - `start`: `"steady"` (default: the steady state at the first throttle with the
+      feed-forward fuel) or `"empty_film"` (the same with ṁ_ff = 0, mvem.md section 7:
+      the paper's ~38 % first-step AFR overshoot). Ignored if `y0` is given.
+    - `options`, `integrator`, `noise`, `key`: as in `simulate`.
+
+    **Returns:** a `Trajectory` with `controller` = `PIDTerms` per sample. `jit`-, `vmap`-
+    (over schedules, faults, keys, parameters, gains) and `grad`-able; `ok` flags a
+    failed or non-finite scenario instead of raising.
+    """
+    dt = check_dt(dt)
+    if start not in STARTS:
+        raise ValueError(f"start={start!r} is not one of {STARTS}")
+    if fuel_offset_kg_s is None:
+        fuel_offset_kg_s = jnp.zeros(jnp.shape(throttle_deg))
+    n = check_trace_lengths(throttle_deg=throttle_deg, fuel_offset_kg_s=fuel_offset_kg_s)
+    throttle_deg = check_throttle(throttle_deg)
+    dtype = jnp.result_type(params.p_a, throttle_deg)
+    faults = no_faults(dtype) if faults is None else faults
+    if is_traced(faults):
+        faults = check_faults(faults)
+    else:
+        _check_fault_windows(faults, t0, t0 + n * dt)
+    return _closed_loop(params, controller, jnp.asarray(throttle_deg, dtype),
+                        jnp.asarray(fuel_offset_kg_s, dtype), dt, jnp.asarray(t0, dtype),
+                        faults, start, y0, options, integrator, noise, key)
+
+
+def _check_fault_windows(faults: FaultSet, t_start, t_end):
+    import numpy as np
+
+    from ._faults import FAULT_NAMES
+
+    mag, on, end = (np.asarray(x) for x in (faults.magnitude, faults.onset_s, faults.end_s))
+    if mag.ndim != 1:
+        return
+    for i in np.flatnonzero(mag != 0):
+        if on[i] >= t_end or end[i] <= t_start:
+            raise ValueError(
+                f"fault {FAULT_NAMES[i]!r}: window [{on[i]}, {end[i]}) s lies outside the "
+                f"rollout [{t_start}, {t_end}) s")
+
+
+@eqx.filter_jit
+def _closed_loop(params, controller, throttle, offset, dt, t0, faults, start, y0, options,
+                 integrator, noise, key):
+    n = throttle.shape[0]
+    times = t0 + dt * jnp.arange(n, dtype=throttle.dtype)
+    fuel0 = jnp.maximum(controller.table(throttle[0]) + offset[0], 0.0)
+    ok0 = jnp.array(True)
+    if y0 is None:
+        ss = steady_state(params, throttle[0], fuel0, active=faults.active(t0),
+                          options=options, throw=False)
+        y0, ok0 = ss.state, ss.success
+        if start == "empty_film":
+            y0 = eqx.tree_at(lambda s: s.m_ff, y0, jnp.zeros_like(y0.m_ff))
+
+    def body(carry, xs):
+        y, u_prev, pid, ok = carry
+        t, k, a, off = xs
+        active, y_true, y_meas, afr_inst = observe(params, options, noise, key, y, t, k,
+                                                   faults, u_prev)
+        base = controller.table(a) + off
+        fuel, pid_next, terms = pid_update(controller.gains, pid, y_meas[3], base, dt)
+        if not controller.feedback:
+            fuel, pid_next = jnp.maximum(base, 0.0), pid
+        inputs = Inputs(a, fuel)
+        y_next, ok_k = advance(params, options, integrator, dt, active, y, t, inputs)
+        rec = (t, a, fuel, y_meas, y_true, afr_inst, active, fault_label(active), y, terms)
+        return (y_next, inputs, pid_next, ok & ok_k), rec
+
+    carry0 = (y0, Inputs(throttle[0], fuel0), pid_init(throttle.dtype), ok0)
+    (_, _, _, ok), rec = jax.lax.scan(body, carry0, (times, jnp.arange(n), throttle, offset))
+    t, a, u, y_meas, y_true, afr_inst, active, label, states, terms = rec
+    ok = ok & all_finite((y_meas, y_true, u))
+    return Trajectory(t, a, u, y_meas, y_true, afr_inst, active, label, states, terms, ok)

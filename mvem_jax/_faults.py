@@ -1,0 +1,147 @@
+"""Faults as data (architecture.md): six kinds, each a signed magnitude with a window.
+
+A `FaultSet` holds one magnitude, onset and end per fault kind; "no fault" is
+magnitude 0, and several faults may be active at once. A fault acts on the samples k
+with onset ≤ t_k < end (the window is resolved at the sample instants, like the
+inputs, so nothing in the vector field looks anything up by time).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+FAULT_NAMES: tuple[str, ...] = (
+    "speed_sensor",
+    "pressure_sensor",
+    "temperature_sensor",
+    "afr_sensor",
+    "air_leak",
+    "injector",
+)
+"""Fault kinds in the order used everywhere (index i ↔ classifier class i + 1)."""
+
+PAPER_MAGNITUDES: dict[str, float] = {
+    "speed_sensor": 0.10,
+    "pressure_sensor": 0.15,
+    "temperature_sensor": 0.10,
+    "afr_sensor": 0.20,
+    "air_leak": 0.10,
+    "injector": -0.15,
+}
+"""The paper's Table 3 as signed fractions (sensor ×(1+f), leak f·ṁ_at, injector ×(1+f))."""
+
+N_FAULTS = len(FAULT_NAMES)
+SENSOR_SLICE = slice(0, 4)
+LEAK, INJECTOR = 4, 5
+_MAG_RANGE = (-0.99, 0.99)
+
+
+def fault_index(name: str) -> int:
+    """Index of a fault kind; a clear error for an unknown name."""
+    try:
+        return FAULT_NAMES.index(name)
+    except ValueError:
+        raise ValueError(
+            f"unknown fault name {name!r}; allowed names: {', '.join(FAULT_NAMES)}"
+        ) from None
+
+
+class FaultSet(eqx.Module):
+    """Magnitudes and windows of the six fault kinds (order `FAULT_NAMES`).
+
+    **Fields:**
+    - `magnitude` [-] (6,): signed fractions; 0 = healthy. Sensor faults scale the
+      measurement by (1 + f), the air leak removes f·ṁ_at from the manifold, the
+      injector delivers (1 + f)·command.
+    - `onset_s` [s] (6,): start of each fault window (inclusive).
+    - `end_s` [s] (6,): end of each window (exclusive); `inf` for a permanent fault.
+    """
+
+    magnitude: Float[Array, "6"] = eqx.field(converter=jnp.asarray)
+    onset_s: Float[Array, "6"] = eqx.field(converter=jnp.asarray)
+    end_s: Float[Array, "6"] = eqx.field(converter=jnp.asarray)
+
+    def __check_init__(self):
+        for name in ("magnitude", "onset_s", "end_s"):
+            shape = jnp.shape(getattr(self, name))
+            if shape[-1:] != (N_FAULTS,):
+                raise ValueError(f"FaultSet.{name} must have last axis {N_FAULTS}, got {shape}")
+        # Concrete values are checked now; traced ones by `check_faults` inside jit.
+        if not any(isinstance(getattr(self, n), jax.core.Tracer)
+                   for n in ("magnitude", "onset_s", "end_s")):
+            mag = np.asarray(self.magnitude)
+            if not np.all(np.isfinite(mag)) or np.any(mag < _MAG_RANGE[0]) or np.any(
+                mag > _MAG_RANGE[1]
+            ):
+                raise ValueError(
+                    f"fault magnitude must be finite and in [{_MAG_RANGE[0]}, {_MAG_RANGE[1]}]"
+                    f" (a signed fraction), got {mag.tolist()}"
+                )
+            on, end = np.asarray(self.onset_s), np.asarray(self.end_s)
+            if np.any(end < on):
+                bad = np.any((end < on).reshape(-1, N_FAULTS), axis=0)
+                names = [FAULT_NAMES[i] for i in np.flatnonzero(bad)]
+                raise ValueError(f"fault end_s precedes onset_s for {names}:"
+                                 f" onset_s={on.tolist()}, end_s={end.tolist()}")
+
+    def active(self, t) -> Float[Array, "6"]:
+        """Magnitudes in force at time `t` [s]: f_i where onset_i ≤ t < end_i, else 0."""
+        on = (t >= self.onset_s) & (t < self.end_s)
+        return jnp.where(on, self.magnitude, 0.0)
+
+
+def no_faults(dtype=None) -> FaultSet:
+    """The healthy engine: all magnitudes 0."""
+    z = jnp.zeros(N_FAULTS, dtype=dtype)
+    return FaultSet(z, z, jnp.full(N_FAULTS, jnp.inf, dtype=dtype))
+
+
+def make_faults(spec: Mapping[str, tuple[float, float, float] | float] | None = None,
+                dtype=None) -> FaultSet:
+    """Build a `FaultSet` from `{name: magnitude}` (permanent) or
+    `{name: (magnitude, onset_s, end_s)}`; kinds not named are healthy.
+
+    Errors name the fault: unknown names, an end before the onset, a magnitude out of
+    range."""
+    mag = np.zeros(N_FAULTS)
+    on = np.zeros(N_FAULTS)
+    end = np.full(N_FAULTS, np.inf)
+    for name, value in (spec or {}).items():
+        i = fault_index(name)
+        if np.ndim(value) == 0:
+            value = (float(value), 0.0, np.inf)
+        if len(value) != 3:
+            raise ValueError(f"fault {name!r}: expected magnitude or (magnitude, onset_s, end_s)")
+        m, o, e = (float(v) for v in value)
+        if not np.isfinite(m) or not _MAG_RANGE[0] <= m <= _MAG_RANGE[1]:
+            raise ValueError(f"fault {name!r}: magnitude must be in "
+                             f"[{_MAG_RANGE[0]}, {_MAG_RANGE[1]}], got {m}")
+        if not np.isfinite(o) or np.isnan(e):
+            raise ValueError(f"fault {name!r}: onset_s must be finite, got {o}")
+        if e < o:
+            raise ValueError(f"fault {name!r}: end_s={e} precedes onset_s={o}")
+        mag[i], on[i], end[i] = m, o, e
+    return FaultSet(jnp.asarray(mag, dtype), jnp.asarray(on, dtype), jnp.asarray(end, dtype))
+
+
+def check_faults(faults: FaultSet) -> FaultSet:
+    """Traced-value checks (inside `jit`): magnitudes in range, end ≥ onset.
+    Returns the fault set, which must be used (so the check is kept)."""
+    bad_mag = jnp.any((faults.magnitude < _MAG_RANGE[0]) | (faults.magnitude > _MAG_RANGE[1])
+                      | ~jnp.isfinite(faults.magnitude))
+    mag = eqx.error_if(faults.magnitude, bad_mag,
+                       f"fault magnitude must be in [{_MAG_RANGE[0]}, {_MAG_RANGE[1]}]")
+    end = eqx.error_if(faults.end_s, jnp.any(faults.end_s < faults.onset_s),
+                       "fault end_s precedes onset_s")
+    return FaultSet(mag, faults.onset_s, end)
+
+
+def sensor_factors(active: Float[Array, "6"]) -> Float[Array, "4"]:
+    """Multiplicative factors (1 + f) on the measured speed, pressure, temperature, AFR."""
+    return 1.0 + active[SENSOR_SLICE]

@@ -1,0 +1,159 @@
+"""Datasets on disk: input traces in, trajectories out (CSV or NPZ, written atomically).
+
+Column order (architecture.md): time_s, throttle_deg, fuel_kg_s, speed_rpm,
+pressure_bar, temperature_k, afr, true_speed_rpm, true_pressure_bar,
+true_temperature_k, true_afr, fault; then extras (afr_instant, the PID terms).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from ._faults import FAULT_NAMES
+from ._trajectory import Trajectory
+
+MEASURED_COLUMNS = ("speed_rpm", "pressure_bar", "temperature_k", "afr")
+TRUE_COLUMNS = tuple("true_" + c for c in MEASURED_COLUMNS)
+DATASET_COLUMNS = ("time_s", "throttle_deg", "fuel_kg_s", *MEASURED_COLUMNS, *TRUE_COLUMNS,
+                   "fault")
+LABEL_NAMES = ("no_fault", *FAULT_NAMES)
+
+
+def atomic_write(path: str | os.PathLike, write) -> Path:
+    """Call `write(tmp_path)` and rename the result onto `path`, so a reader never sees
+    a half-written file (and an interrupted run leaves the old file intact)."""
+    path = Path(path)
+    directory = path.parent if str(path.parent) else Path(".")
+    if not directory.exists():
+        raise ValueError(f"output directory {str(directory)!r} does not exist")
+    if not os.access(directory, os.W_OK):
+        raise ValueError(f"output directory {str(directory)!r} is not writable")
+    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=directory)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def write_json(path, obj) -> Path:
+    def write(tmp):
+        with open(tmp, "w") as f:
+            json.dump(obj, f, indent=2, allow_nan=False, default=_json_default)
+            f.write("\n")
+    return atomic_write(path, write)
+
+
+def _json_default(x):
+    if isinstance(x, np.generic | np.ndarray):
+        return x.tolist()
+    raise TypeError(f"not JSON-serialisable: {type(x)}")
+
+
+def read_inputs_csv(path) -> dict[str, np.ndarray | float]:
+    """Read an input trace: columns `time_s,throttle_deg` (closed loop) or
+    `time_s,throttle_deg,fuel_kg_s` (open loop), equally spaced in time.
+
+    **Returns:** `{"time_s", "throttle_deg", "fuel_kg_s" (or None), "dt"}`.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"inputs file {str(path)!r} does not exist")
+    with open(path, newline="") as f:
+        reader = csv.reader(f)
+        try:
+            header = [h.strip() for h in next(reader)]
+        except StopIteration:
+            raise ValueError(f"inputs file {str(path)!r} is empty") from None
+        rows = [r for r in reader if r and any(c.strip() for c in r)]
+    missing = [c for c in ("time_s", "throttle_deg") if c not in header]
+    if missing:
+        raise ValueError(f"inputs file {str(path)!r} is missing column(s) {missing}; "
+                         "expected time_s,throttle_deg[,fuel_kg_s]")
+    try:
+        data = np.array([[float(c) for c in r] for r in rows], dtype=float)
+    except ValueError as e:
+        raise ValueError(f"inputs file {str(path)!r}: non-numeric value ({e})") from None
+    if data.ndim != 2 or data.shape[0] < 2 or data.shape[1] != len(header):
+        raise ValueError(f"inputs file {str(path)!r} needs >= 2 rows with {len(header)} "
+                         "values each")
+    col = {h: data[:, i] for i, h in enumerate(header)}
+    t = col["time_s"]
+    steps = np.diff(t)
+    dt = float(np.mean(steps))
+    if not np.all(np.isfinite(t)) or dt <= 0 or np.max(np.abs(steps - dt)) > 1e-6 * max(dt, 1):
+        raise ValueError(f"inputs file {str(path)!r}: time_s must be increasing and equally "
+                         f"spaced (got steps between {steps.min()} and {steps.max()} s)")
+    return {"time_s": t, "throttle_deg": col["throttle_deg"],
+            "fuel_kg_s": col.get("fuel_kg_s"), "dt": dt}
+
+
+def trajectory_columns(traj: Trajectory) -> dict[str, np.ndarray]:
+    """The dataset columns of one trajectory (no batch axis) as NumPy arrays."""
+    y_meas, y_true = np.asarray(traj.y_meas), np.asarray(traj.y_true)
+    if y_meas.ndim != 2:
+        raise ValueError("write one trajectory at a time (got a batch)")
+    cols = {"time_s": np.asarray(traj.time_s), "throttle_deg": np.asarray(traj.throttle_deg),
+            "fuel_kg_s": np.asarray(traj.fuel_kg_s)}
+    cols.update({c: y_meas[:, i] for i, c in enumerate(MEASURED_COLUMNS)})
+    cols.update({c: y_true[:, i] for i, c in enumerate(TRUE_COLUMNS)})
+    cols["fault"] = np.array([LABEL_NAMES[i] for i in np.asarray(traj.label)])
+    cols["afr_instant"] = np.asarray(traj.afr_instant)
+    if traj.controller is not None:
+        for name, value in traj.controller._asdict().items():
+            cols["pid_" + name] = np.asarray(value)
+    return cols
+
+
+def write_dataset(path, traj: Trajectory, meta: dict | None = None) -> Path:
+    """Write a trajectory as CSV or NPZ (by suffix), plus `PATH.json` with `meta`."""
+    path = Path(path)
+    cols = trajectory_columns(traj)
+    if path.suffix == ".csv":
+        def write(tmp):
+            names = list(cols)
+            with open(tmp, "w", newline="") as f:
+                w = csv.writer(f)
+                w.writerow(names)
+                for k in range(len(cols["time_s"])):
+                    w.writerow([cols[n][k] if n == "fault" else repr(float(cols[n][k]))
+                                for n in names])
+    elif path.suffix == ".npz":
+        def write(tmp):
+            with open(tmp, "wb") as f:
+                np.savez(f, **cols)
+    else:
+        raise ValueError(f"output file {str(path)!r}: suffix must be .csv or .npz")
+    atomic_write(path, write)
+    if meta is not None:
+        write_json(path.with_name(path.name + ".json"), meta)
+    return path
+
+
+def read_dataset(path) -> dict[str, np.ndarray]:
+    """Read back a dataset written by `write_dataset` (CSV or NPZ)."""
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"dataset {str(path)!r} does not exist")
+    if path.suffix == ".npz":
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        rows = list(reader)
+        names = reader.fieldnames or []
+    missing = [c for c in DATASET_COLUMNS if c not in names]
+    if missing:
+        raise ValueError(f"dataset {str(path)!r} is missing column(s) {missing}")
+    return {n: (np.array([r[n] for r in rows]) if n == "fault"
+                else np.array([float(r[n]) for r in rows])) for n in names}

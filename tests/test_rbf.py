@@ -1,0 +1,122 @@
+"""RBF network: against a hand computation and NumPy; jit/vmap/grad; width validation."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fdi import RBFNetwork, rbf_from_centres
+
+
+def _numpy_rbf(x, c, s, w, b):
+    d2 = ((x[None, :] - c) ** 2).sum(-1)
+    phi = np.exp(-d2 / np.broadcast_to(s, d2.shape) ** 2)
+    return w @ phi + b, phi
+
+
+def _random_net(rng, h=7, d=3, m=2, per_unit=False):
+    c = rng.normal(size=(h, d))
+    s = rng.uniform(0.5, 2.0, size=(h,)) if per_unit else np.float64(1.3)
+    return RBFNetwork(c, s, rng.normal(size=(m, h)), rng.normal(size=(m,))), (c, s)
+
+
+def test_hand_computation():
+    # centres 0 and 1 on a line, σ = 1, x = 0.5: both units give exp(−0.25).
+    net = RBFNetwork([[0.0], [1.0]], 1.0, [[1.0, 2.0]], [0.5])
+    y = net(jnp.array([0.5]))
+    assert y.shape == (1,)
+    np.testing.assert_allclose(y, [3 * np.exp(-0.25) + 0.5], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(net.features(jnp.array([0.0])), [1.0, np.exp(-1.0)], atol=1e-15)
+    np.testing.assert_allclose(
+        net.features(jnp.array([0.0]), with_bias=True), [1.0, np.exp(-1.0), 1.0], atol=1e-15
+    )
+
+
+@pytest.mark.parametrize("per_unit", [False, True])
+def test_matches_numpy(per_unit):
+    rng = np.random.default_rng(0)
+    net, _ = _random_net(rng, per_unit=per_unit)
+    for _ in range(5):
+        x = rng.normal(size=3)
+        y_ref, phi_ref = _numpy_rbf(
+            x, np.asarray(net.centres), np.asarray(net.widths), np.asarray(net.weights),
+            np.asarray(net.bias),
+        )
+        np.testing.assert_allclose(net(x), y_ref, rtol=1e-13, atol=1e-14)
+        np.testing.assert_allclose(net.features(x), phi_ref, rtol=1e-13, atol=1e-15)
+
+
+def test_jit_vmap_grad():
+    rng = np.random.default_rng(1)
+    net, (c, s) = _random_net(rng, per_unit=True)
+    xs = jnp.asarray(rng.normal(size=(11, 3)))
+    plain = jnp.stack([net(x) for x in xs])
+    np.testing.assert_allclose(eqx.filter_jit(lambda n, x: n(x))(net, xs[0]), plain[0], rtol=1e-14)
+    np.testing.assert_allclose(jax.vmap(net)(xs), plain, rtol=1e-14)
+    jit_vmap = eqx.filter_jit(lambda n, xs: jax.vmap(n)(xs))
+    np.testing.assert_allclose(jit_vmap(net, xs), plain, rtol=1e-14)
+
+    # grad wrt the input against the analytic Jacobian: dy/dx = Σ_i W_i φ_i (−2 (x − c_i)/σ_i²)
+    x = xs[0]
+    jac = jax.jacobian(net)(x)
+    phi = np.asarray(net.features(x))
+    dphi = (-2 * (np.asarray(x)[None] - c) / s[:, None] ** 2) * phi[:, None]
+    np.testing.assert_allclose(jac, np.asarray(net.weights) @ dphi, rtol=1e-12, atol=1e-14)
+
+    # grad wrt the parameters (all four fields) exists and is finite
+    g = eqx.filter_grad(lambda n: jnp.sum(n(x) ** 2))(net)
+    for leaf in jax.tree_util.tree_leaves(g):
+        assert np.all(np.isfinite(leaf))
+    # wrt the width: analytic d/dσ of φ_i = φ_i · 2 d²/σ³
+    d2 = ((np.asarray(x)[None] - c) ** 2).sum(-1)
+    dsig = np.asarray(net.weights) * (phi * 2 * d2 / s**3)[None]
+    np.testing.assert_allclose(
+        jax.jacobian(lambda w: eqx.tree_at(lambda n: n.widths, net, w)(x))(net.widths),
+        dsig, rtol=1e-12, atol=1e-14,
+    )
+
+
+def test_no_recompile_on_new_values():
+    rng = np.random.default_rng(2)
+    f = eqx.filter_jit(eqx.debug.assert_max_traces(lambda n, x: n(x), max_traces=1))
+    for seed in range(3):
+        net, _ = _random_net(np.random.default_rng(seed))
+        f(net, jnp.asarray(rng.normal(size=3)))
+
+
+@pytest.mark.parametrize("widths", [0.0, -1.0, np.inf, [1.0, 0.0, 1.0], [1.0, -2.0, 3.0]])
+def test_bad_widths(widths):
+    with pytest.raises(ValueError, match="widths"):
+        RBFNetwork(np.zeros((3, 2)), widths, np.zeros((1, 3)), np.zeros(1))
+
+
+def test_bad_widths_traced():
+    c, w, b = jnp.zeros((3, 2)), jnp.ones((1, 3)), jnp.zeros(1)
+    f = eqx.filter_jit(lambda s: RBFNetwork(c, s, w, b)(jnp.zeros(2)))
+    assert np.isfinite(f(jnp.asarray(1.0))).all()
+    with pytest.raises(Exception, match="widths"):
+        jax.block_until_ready(f(jnp.asarray(-1.0)))
+
+
+def test_bad_shapes():
+    with pytest.raises(ValueError, match="widths"):
+        RBFNetwork(np.zeros((3, 2)), np.ones(4), np.zeros((1, 3)), np.zeros(1))
+    with pytest.raises(ValueError, match="weights"):
+        RBFNetwork(np.zeros((3, 2)), 1.0, np.zeros((1, 4)), np.zeros(1))
+    with pytest.raises(ValueError, match="bias"):
+        RBFNetwork(np.zeros((3, 2)), 1.0, np.zeros((1, 3)), np.zeros(2))
+    with pytest.raises(ValueError, match="centres"):
+        RBFNetwork(np.zeros(3), 1.0, np.zeros((1, 3)), np.zeros(1))
+    net = rbf_from_centres(np.zeros((3, 2)), 1.0, 2)
+    with pytest.raises(ValueError, match="`x`"):
+        net(jnp.zeros(3))
+    with pytest.raises(ValueError, match="n_outputs"):
+        rbf_from_centres(np.zeros((3, 2)), 1.0, 0)
+
+
+def test_rbf_from_centres():
+    net = rbf_from_centres(np.ones((4, 2)), np.full(4, 0.5), 3)
+    assert net.weights.shape == (3, 4) and net.bias.shape == (3,)
+    assert (net.n_hidden, net.n_inputs, net.n_outputs) == (4, 2, 3)
+    np.testing.assert_array_equal(net(jnp.ones(2)), np.zeros(3))
