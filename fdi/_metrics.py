@@ -67,8 +67,10 @@ def _check_labels(labels, n_classes: int, name: str = "labels") -> Array:
             f"{name} must be a 1-D integer array (one class index per sample), got shape "
             f"{labels.shape} and dtype {labels.dtype}"
         )
+    if labels.shape[0] == 0:
+        raise ValueError(f"{name} must have at least one sample")
     conc = _concrete(labels)
-    if conc is not None and conc.size and (conc.min() < 0 or conc.max() >= n_classes):
+    if conc is not None and (conc.min() < 0 or conc.max() >= n_classes):
         raise ValueError(
             f"{name} must be in 0..{n_classes - 1} (FAULT_CLASSES order), got values in "
             f"{conc.min()}..{conc.max()}"

@@ -11,6 +11,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from ._kmeans import kmeans, p_nearest_widths
@@ -208,7 +209,7 @@ def _prepare(u, y, hidden, spec):
         raise ValueError(
             f"`u` and `y` must have the same number of samples; got {u.shape[0]} and {y.shape[0]}."
         )
-    if not isinstance(hidden, int) or hidden < 2:
+    if not isinstance(hidden, (int, np.integer)) or hidden < 2:
         raise ValueError(f"`hidden` (number of RBF units) must be an integer >= 2; got {hidden!r}.")
     n_rows = u.shape[0] - spec.max_lag
     if n_rows < hidden + 1:
@@ -225,14 +226,16 @@ def _prepare(u, y, hidden, spec):
     return spec, u_scaler, y_scaler, x, targets
 
 
-def _centres_widths(x, hidden, key, centres, p, shared_width, n_init):
+def _centres_widths(x, hidden, key, centres, p, shared_width, n_init, width_scale):
+    if not (isinstance(width_scale, (int, float)) and 0 < width_scale < float("inf")):
+        raise ValueError(f"`width_scale` must be a finite number > 0; got {width_scale!r}.")
     if centres == "kmeans":
         c = kmeans(x, hidden, key=key, n_init=n_init).centres
     elif centres == "random":
         c = jax.random.uniform(key, (hidden, x.shape[1]), x.dtype)
     else:
         raise ValueError(f"`centres` must be 'kmeans' or 'random'; got {centres!r}.")
-    return c, p_nearest_widths(c, p, shared=shared_width)
+    return c, width_scale * p_nearest_widths(c, p, shared=shared_width)
 
 
 def init_narx(
@@ -245,6 +248,7 @@ def init_narx(
     centres: str = "kmeans",
     p: int = 2,
     shared_width: bool = True,
+    width_scale: float = 1.0,
     weight_scale: float = 0.1,
     n_init: int = 10,
 ) -> NARXModel:
@@ -253,7 +257,8 @@ def init_narx(
 
     **Arguments:**
 
-    - `u`, `y`, `hidden`, `spec`, `p`, `shared_width`, `n_init`: as for [`fit_narx_rls`][].
+    - `u`, `y`, `hidden`, `spec`, `p`, `shared_width`, `width_scale`, `n_init`: as for
+      [`fit_narx_rls`][].
     - `key`: PRNG key (centres and weights).
     - `centres`: `"kmeans"` (on the regressors) or `"random"` (uniform in the scaled
       regressor box [0, 1]^p).
@@ -264,7 +269,7 @@ def init_narx(
     """
     spec, u_scaler, y_scaler, x, _ = _prepare(u, y, hidden, spec)
     k_c, k_w = jax.random.split(key)
-    c, widths = _centres_widths(x, hidden, k_c, centres, p, shared_width, n_init)
+    c, widths = _centres_widths(x, hidden, k_c, centres, p, shared_width, n_init, width_scale)
     n_y = y_scaler.lo.shape[0]
     net = RBFNetwork(
         c,
@@ -287,6 +292,7 @@ def fit_narx_rls(
     w0: float = 1e-6,
     p: int = 2,
     shared_width: bool = True,
+    width_scale: float = 1.0,
     n_init: int = 10,
     sqrt: bool | None = None,
 ) -> NARXModel:
@@ -304,12 +310,15 @@ def fit_narx_rls(
     - `key`: PRNG key for K-means.
     - `mu`, `p0`, `w0`: RLS forgetting factor in (0, 1], P(0) scale > 0, w(0) scale
       (paper: 0.98, 1e8, 1e-6). `sqrt`: RLS covariance form (see [`rls_init`][]).
-    - `p`: neighbours for the width rule; `shared_width`: one width for all units.
+    - `p`: neighbours for the width rule; `shared_width`: one width for all units;
+      `width_scale`: a factor on the rule's widths (1 = the rule as published; wider
+      units often free-run better, see the tests).
+    - `n_init`: K-means restarts.
 
     **Returns:** the trained [`NARXModel`][].
     """
     spec, u_scaler, y_scaler, x, targets = _prepare(u, y, hidden, spec)
-    c, widths = _centres_widths(x, hidden, key, "kmeans", p, shared_width, n_init)
+    c, widths = _centres_widths(x, hidden, key, "kmeans", p, shared_width, n_init, width_scale)
     net = rbf_from_centres(c, widths, targets.shape[1])
     phi = jax.vmap(lambda r: net.features(r, with_bias=True))(x)
     state = fit_rls(phi, targets, mu=mu, p0=p0, w0=w0, sqrt=sqrt)

@@ -481,14 +481,14 @@ def make_schedule(
     _check_key(key)
     if n_samples is None:
         raise ValueError(f"`n_samples` must be given for schedule kind {kind!r}")
+    amplitude = params.get("amplitude_kg_s", DEFAULT_PRBS_AMPLITUDE_KG_S)
+    if kind == "prbs" and params.get("min_fuel") is not None:  # fail before any work
+        amplitude = prbs_fuel_check(amplitude, params["min_fuel"])
     k_throttle, k_fuel = jax.random.split(key)
     ras = {k: v for k, v in params.items() if k in _RAS_PARAMS}
     throttle = random_amplitude_sequence(k_throttle, n_samples, **ras)
     if kind == "ras":
         return Schedule(throttle, jnp.zeros_like(throttle))
-    amplitude = params.get("amplitude_kg_s", DEFAULT_PRBS_AMPLITUDE_KG_S)
-    if params.get("min_fuel") is not None:
-        amplitude = prbs_fuel_check(amplitude, params["min_fuel"])
     fuel = prbs(
         k_fuel,
         n_samples,

@@ -271,6 +271,10 @@ def test_metric_bad_inputs():
         fdi.scenario_metrics(ALARM, LABELS, dt=DT, warmup=-1)
     with pytest.raises(ValueError, match="grace must be a non-negative integer"):
         fdi.detection_rates(ALARM, LABELS, grace=1.5)
+    with pytest.raises(ValueError, match="at least one sample"):
+        fdi.detection_rates(np.zeros(0, bool), np.zeros(0, np.int32))
+    with pytest.raises(ValueError, match="decision must be in 0..6"):
+        fdi.confusion_matrix(DECISION + 7, LABELS)
     with pytest.raises(ValueError, match="decision must have shape"):
         fdi.confusion_matrix(DECISION[:3], LABELS)
 

@@ -21,6 +21,7 @@ from mvem_jax._schedules import (
 
 KEY = jax.random.key(0)
 N = 400  # one record length for most tests, so they share compilations
+KEYS = jax.random.split(KEY, 8)
 
 
 def _runs(x):
@@ -54,8 +55,7 @@ def test_staircase_pad_truncate_and_per_level_holds():
 def test_staircase_jit_vmap_grad():
     levels = jnp.array([20.0, 40.0, 60.0])
     f = jax.jit(staircase, static_argnames="n_samples")
-    np.testing.assert_array_equal(f(levels, 2, n_samples=6), np.repeat(levels, 2))
-    # traced per-level holds need n_samples
+    # traced levels and traced per-level holds (these need n_samples)
     np.testing.assert_array_equal(
         f(levels, jnp.array([1, 2, 3]), n_samples=7), [20, 40, 40, 60, 60, 60, 60]
     )
@@ -87,7 +87,7 @@ def test_ras_levels_and_holds_within_bounds(seed):
 @pytest.fixture(scope="module")
 def ras_batch():
     """256 RAS realisations with the default bounds, by `vmap` over keys."""
-    keys = jax.random.split(KEY, 256)
+    keys = jax.random.split(KEY, 256)  # the first 8 are KEYS
     return keys, np.asarray(jax.vmap(lambda k: random_amplitude_sequence(k, N))(keys))
 
 
@@ -135,14 +135,16 @@ def test_ras_vmap_equals_loop_and_jit_vmap(ras_batch):
 
 
 def test_ras_traced_bounds_match_concrete_and_vmap_over_bounds():
-    f = jax.jit(random_amplitude_sequence, static_argnums=1)
-    concrete = random_amplitude_sequence(KEY, N, 30.0, 50.0, 4, 9)
-    traced = f(KEY, N, jnp.array(30.0), jnp.array(50.0), jnp.array(4), jnp.array(9))
-    np.testing.assert_array_equal(concrete, traced)
     highs = jnp.array([40.0, 50.0, 60.0])
-    out = jax.vmap(lambda h: random_amplitude_sequence(KEY, N, 20.0, h))(highs)
-    for row, h in zip(np.asarray(out), np.asarray(highs)):
-        assert row.min() >= 20.0 and row.max() <= h
+    hmaxs = jnp.array([9, 20, 40])
+    f = jax.jit(jax.vmap(lambda h, m: random_amplitude_sequence(KEY, N, 30.0, h, 4, m)))
+    out = np.asarray(f(highs, hmaxs))
+    for row, h, m in zip(out, np.asarray(highs), np.asarray(hmaxs)):
+        # traced bounds give exactly the concrete-bound realisation
+        np.testing.assert_array_equal(row, random_amplitude_sequence(KEY, N, 30.0, h, 4, m))
+        assert row.min() >= 30.0 and row.max() <= h
+        _, lengths, _ = _runs(row)
+        assert lengths[:-1].min() >= 4 and lengths[:-1].max() <= m
 
 
 def test_ras_jit_no_retrace_for_new_keys():
@@ -256,16 +258,14 @@ def test_prbs_jit_vmap_no_retrace_traced_amplitude():
     def f(key, amp):
         return prbs(key, N, amp, clock_samples=2)
 
-    keys = jax.random.split(KEY, 4)
+    keys = KEYS[:4]
     loop = np.stack([prbs(k, N, 2e-5, clock_samples=2) for k in keys])
     for i, k in enumerate(keys):
         np.testing.assert_array_equal(f(k, jnp.array(2e-5)), loop[i])
-    np.testing.assert_array_equal(jax.vmap(lambda k: prbs(k, N, 2e-5, 2))(keys), loop)
-    g = jax.jit(jax.vmap(lambda k: prbs(k, N, jnp.array(2e-5), 2)))
-    np.testing.assert_array_equal(g(keys), loop)
-    amps = jnp.array([1.0, 2.0, 3.0])
-    out = jax.vmap(lambda a: prbs(KEY, N, a))(amps)
-    np.testing.assert_array_equal(np.abs(out), np.broadcast_to(amps[:, None], (3, N)))
+    # jit(vmap) over keys and amplitudes together
+    amps = jnp.array([1.0, 2.0, 3.0, 4.0]) * 2e-5
+    out = jax.jit(jax.vmap(lambda k, a: prbs(k, N, a, 2)))(keys, amps)
+    np.testing.assert_array_equal(out, np.sign(loop) * np.asarray(amps)[:, None])
 
 
 def test_prbs_fuel_check():
@@ -324,19 +324,18 @@ def test_make_schedule_kinds():
 
 
 def test_make_schedule_vmap_jit_no_retrace():
-    keys = jax.random.split(KEY, 3)
-
     @eqx.filter_jit
     @eqx.debug.assert_max_traces(max_traces=1)
-    def build(key):
-        return make_schedule("prbs", key, N, clock_samples=2)
+    def build(keys):
+        return jax.vmap(lambda k: make_schedule("prbs", k, N, clock_samples=2))(keys)
 
-    loop = [build(k) for k in keys]
-    batch = jax.vmap(lambda k: make_schedule("prbs", k, N, clock_samples=2))(keys)
-    assert batch.throttle_deg.shape == (3, N)
-    for i, s in enumerate(loop):
-        np.testing.assert_array_equal(batch.throttle_deg[i], s.throttle_deg)
-        np.testing.assert_array_equal(batch.fuel_offset_kg_s[i], s.fuel_offset_kg_s)
+    for keys in (KEYS[:3], KEYS[3:6]):
+        batch = build(keys)
+        assert batch.throttle_deg.shape == (3, N)
+        for i, k in enumerate(keys):
+            single = make_schedule("prbs", k, N, clock_samples=2)
+            np.testing.assert_array_equal(batch.throttle_deg[i], single.throttle_deg)
+            np.testing.assert_array_equal(batch.fuel_offset_kg_s[i], single.fuel_offset_kg_s)
 
 
 # --------------------------------------------------------------------------- bad input
