@@ -62,11 +62,14 @@ def cmd_simulate(args) -> int:
         raise ValueError(f"--out {args.out!r}: the suffix must be .csv or .npz")
     params = mj.EngineParams()
     spec = dict(parse_fault(f) for f in args.fault or [])
-    faults = mj.make_faults(spec)
+    try:
+        faults = mj.make_faults(spec)
+    except ValueError as e:
+        raise ValueError(f"--fault: {e}") from None
     key = jax.random.key(args.seed)
     k_sched, k_noise = jax.random.split(key)
     noise_key = k_noise if args.noise > 0 else None
-    meta = {"version": mj.__version__, "command": sys.argv[1:], "seed": args.seed,
+    meta = {"version": mj.__version__, "command": args.argv, "seed": args.seed,
             "dt": args.dt, "noise": args.noise, "faults": {k: list(v) for k, v in spec.items()},
             "start": args.start, "gains": args.gains, "x64": True}
     if args.inputs:
@@ -139,7 +142,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
+    args.argv = argv
     try:
         return args.func(args)
     except ValueError as e:

@@ -85,3 +85,20 @@ from ._metrics import roc_auc as roc_auc
 from ._metrics import tdr_at_far as tdr_at_far
 from ._metrics import minimum_detectable_fault as minimum_detectable_fault
 from ._metrics import summarise_scenario as summarise_scenario
+
+# --- the classifier and the whole detector (paper Fig. 18)
+from ._classifier import FaultClassifier as FaultClassifier
+from ._classifier import classify as classify
+from ._classifier import fit_classifier as fit_classifier
+from ._classifier import classification_accuracy as classification_accuracy
+from ._classifier import select_hidden as select_hidden
+from ._detector import Detector as Detector
+from ._detector import Diagnosis as Diagnosis
+from ._detector import diagnose as diagnose
+from ._scenarios import TABLE4_ONSETS as TABLE4_ONSETS
+from ._scenarios import ScenarioBatch as ScenarioBatch
+from ._scenarios import inputs_of as inputs_of
+from ._scenarios import make_batch as make_batch
+from ._scenarios import run_scenarios as run_scenarios
+from ._scenarios import single_fault as single_fault
+from ._scenarios import table4_faults as table4_faults

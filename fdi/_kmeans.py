@@ -189,8 +189,14 @@ def p_nearest_widths(
         )
     if not isinstance(p, (int, np.integer)) or not 1 <= p <= n - 1:
         raise ValueError(f"`p` must be an integer in [1, {n - 1}] (H - 1); got {p!r}.")
+    return _p_nearest(centres, int(p), bool(shared))
+
+
+@ft.partial(jax.jit, static_argnames=("p", "shared"))
+def _p_nearest(centres, p, shared):
+    n = centres.shape[0]
     d2 = jnp.sum((centres[:, None, :] - centres[None, :, :]) ** 2, axis=-1)
     d2 = jnp.where(jnp.eye(n, dtype=bool), jnp.inf, d2)
-    nearest = -jax.lax.top_k(-d2, int(p))[0]
+    nearest = -jax.lax.top_k(-d2, p)[0]
     sigma = jnp.sqrt(jnp.mean(nearest, axis=1))
     return jnp.mean(sigma) if shared else sigma

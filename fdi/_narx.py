@@ -75,12 +75,16 @@ class NARXModel(eqx.Module):
 # ---------------------------------------------------------------------------------------
 
 
+# Jitted so that eager (un-jitted) calls reuse one compiled executable per shape instead
+# of re-tracing the scan every call; inside a user's jit/vmap/grad this is a no-op.
+@eqx.filter_jit
 def _one_step_scaled(net: RBFNetwork, spec: RegressorSpec, u_s: Array, y_s: Array) -> Array:
     """Scaled one-step predictions for k = max_lag..N−1, shape (N − max_lag, n_y)."""
     x, _ = build_regressors(spec, u_s, y_s)
     return jax.vmap(net.checked()._apply)(x)
 
 
+@eqx.filter_jit
 def _free_run_scaled(
     net: RBFNetwork,
     spec: RegressorSpec,

@@ -75,9 +75,12 @@ class RBFNetwork(eqx.Module):
         return self.weights.shape[0]
 
     def checked(self) -> RBFNetwork:
-        """This network with an `eqx.error_if` on its widths (for traced widths, where the
-        construction-time check cannot see values). Call once outside a loop, then use the
-        result inside it."""
+        """This network with its widths checked > 0: at once for concrete widths, or by an
+        `eqx.error_if` for traced ones (where the construction-time check cannot see
+        values). Call once outside a loop, then use the result inside it."""
+        if _is_concrete(self.widths):
+            _check_widths_concrete(self.widths, self.n_hidden)
+            return self
         widths = eqx.error_if(
             self.widths, ~jnp.all(self.widths > 0), "`widths` must be > 0 (range (0, inf))."
         )

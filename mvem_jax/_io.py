@@ -38,6 +38,9 @@ def atomic_write(path: str | os.PathLike, write) -> Path:
     os.close(fd)
     try:
         write(tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual permissions
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -90,7 +93,7 @@ def read_inputs_csv(path) -> dict[str, np.ndarray | float]:
     col = {h: data[:, i] for i, h in enumerate(header)}
     t = col["time_s"]
     steps = np.diff(t)
-    dt = float(np.mean(steps))
+    dt = float(np.round((t[-1] - t[0]) / (len(t) - 1), 12))
     if not np.all(np.isfinite(t)) or dt <= 0 or np.max(np.abs(steps - dt)) > 1e-6 * max(dt, 1):
         raise ValueError(f"inputs file {str(path)!r}: time_s must be increasing and equally "
                          f"spaced (got steps between {steps.min()} and {steps.max()} s)")

@@ -20,6 +20,13 @@ from jaxtyping import Array, Float
 from ._checks import is_traced
 
 
+def _as_float(x):
+    """A float array of the default float dtype, so every gain set has the same type (a
+    new set then never recompiles the closed loop)."""
+    x = jnp.asarray(x)
+    return x.astype(x.dtype if jnp.issubdtype(x.dtype, jnp.floating) else float)
+
+
 class PIDGains(eqx.Module):
     """PID gains in the paper's form G_c(s) = K_p·(1 + 1/(T_i·s) + T_d·s).
 
@@ -30,10 +37,10 @@ class PIDGains(eqx.Module):
     - `setpoint` [-]: the AFR target (14.7).
     """
 
-    kp: Float[Array, ""] = eqx.field(default=1e-5, converter=jnp.asarray)
-    ti: Float[Array, ""] = eqx.field(default=100.0, converter=jnp.asarray)
-    td: Float[Array, ""] = eqx.field(default=0.01, converter=jnp.asarray)
-    setpoint: Float[Array, ""] = eqx.field(default=14.7, converter=jnp.asarray)
+    kp: Float[Array, ""] = eqx.field(default=1e-5, converter=_as_float)
+    ti: Float[Array, ""] = eqx.field(default=100.0, converter=_as_float)
+    td: Float[Array, ""] = eqx.field(default=0.01, converter=_as_float)
+    setpoint: Float[Array, ""] = eqx.field(default=14.7, converter=_as_float)
 
     def __check_init__(self):
         if is_traced((self.kp, self.ti, self.td, self.setpoint)):

@@ -31,16 +31,17 @@ def test_exact_on_separable_set():
 
 @pytest.mark.parametrize(
     "name,k",
-    [("blobs", 8), ("uniform", 15), ("random_walk", 15)],
+    [("blobs", 8), ("blobs", 15), ("uniform", 15), ("random_walk", 15)],
 )
 def test_inertia_matches_sklearn(name, k):
     rng = np.random.default_rng(1)
+    # (2068, 6) with k = 15 is the shape of the NARX tests' regressors: one compile
     if name == "blobs":
-        x = make_blobs(1500, 6, centers=8, random_state=0)[0]
+        x = make_blobs(2068, 6, centers=8, random_state=0)[0]
     elif name == "uniform":  # no cluster structure: many local minima
-        x = rng.uniform(size=(1500, 6))
+        x = rng.uniform(size=(2068, 6))
     else:  # NARX-like: smooth trajectories
-        x = np.cumsum(rng.normal(size=(1500, 6)), axis=0)
+        x = np.cumsum(rng.normal(size=(2068, 6)), axis=0)
     res = kmeans(x, k, key=jax.random.key(0), n_init=10)
     sk = KMeans(k, n_init=10, random_state=0).fit(x)
     ratio = float(res.inertia) / sk.inertia_
@@ -54,19 +55,19 @@ def test_inertia_matches_sklearn(name, k):
 
 
 def test_seeded_and_jittable():
-    x = np.random.default_rng(2).uniform(size=(300, 3))
-    a = kmeans(x, 5, key=jax.random.key(3), n_init=3)
-    b = kmeans(x, 5, key=jax.random.key(3), n_init=3)
+    x = np.random.default_rng(2).uniform(size=(100, 2))  # the separable test's shape
+    a = kmeans(x, 4, key=jax.random.key(3))
+    b = kmeans(x, 4, key=jax.random.key(3))
     np.testing.assert_array_equal(a.centres, b.centres)
-    f = jax.jit(lambda x, key: kmeans(x, 5, key=key, n_init=3))
+    f = jax.jit(lambda x, key: kmeans(x, 4, key=key))
     c = f(jnp.asarray(x), jax.random.key(3))
     np.testing.assert_allclose(c.centres, a.centres, rtol=1e-12)
 
 
 def test_fewer_distinct_points_than_clusters():
-    # Two distinct points, three clusters: must not produce NaN; inertia 0.
-    x = np.repeat(np.array([[0.0, 0.0], [1.0, 1.0]]), 10, axis=0)
-    res = kmeans(x, 3, key=jax.random.key(0), n_init=2)
+    # Two distinct points, four clusters: must not produce NaN; inertia 0.
+    x = np.repeat(np.array([[0.0, 0.0], [1.0, 1.0]]), 50, axis=0)
+    res = kmeans(x, 4, key=jax.random.key(0))
     assert np.all(np.isfinite(res.centres))
     assert float(res.inertia) == 0.0
 
@@ -92,7 +93,7 @@ def test_bad_inputs():
 
 def test_p_nearest_widths_brute_force():
     c = np.random.default_rng(4).normal(size=(9, 3))
-    for p in (1, 2, 5, 8):
+    for p in (1, 5, 8):
         ref = []
         for i in range(9):
             d2 = sorted(((c[i] - c[j]) ** 2).sum() for j in range(9) if j != i)

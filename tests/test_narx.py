@@ -45,8 +45,11 @@ def simulate(u):
     for k in range(2, n):
         y1, y2 = y[k - 1]
         y[k, 0] = (
-            1.2 * y1 - 0.4 * y[k - 2, 0] + 0.2 * np.tanh(3 * (u[k - 1, 0] - 0.5))
-            + 0.1 * u[k - 1, 1] * y2 + 0.2
+            1.2 * y1
+            - 0.4 * y[k - 2, 0]
+            + 0.2 * np.tanh(3 * (u[k - 1, 0] - 0.5))
+            + 0.1 * u[k - 1, 1] * y2
+            + 0.2
         )
         y[k, 1] = 0.8 * y2 + 0.1 * y1**2 / (1 + y1) + 0.15 * u[k - 1, 1] + 0.05
     return y
@@ -126,9 +129,7 @@ def test_build_regressors_against_loop():
     u, y = rng.normal(size=(30, 2)), rng.normal(size=(30, 3))
     spec = RegressorSpec((0, 2), (1, 3))
     x, t = build_regressors(spec, u, y)
-    rows = [
-        np.concatenate([u[k], u[k - 2], y[k - 1], y[k - 3]]) for k in range(3, 30)
-    ]
+    rows = [np.concatenate([u[k], u[k - 2], y[k - 1], y[k - 3]]) for k in range(3, 30)]
     np.testing.assert_array_equal(x, np.stack(rows))
     np.testing.assert_array_equal(t, y[3:])
     with pytest.raises(ValueError, match="same number of samples"):
@@ -145,7 +146,9 @@ def test_stack_columns():
     with pytest.raises(ValueError, match=r"missing the column\(s\) \['pressure_bar'"):
         stack_columns(data, fdi.DEFAULT_OUTPUT_COLUMNS)
     with pytest.raises(ValueError, match="column `fuel_kg_s`"):
-        stack_columns({"throttle_deg": np.zeros(3), "fuel_kg_s": np.zeros(4)}, ["throttle_deg", "fuel_kg_s"])
+        stack_columns(
+            {"throttle_deg": np.zeros(3), "fuel_kg_s": np.zeros(4)}, ["throttle_deg", "fuel_kg_s"]
+        )
 
 
 # ---------------------------------------------------------------------------------------
@@ -225,9 +228,7 @@ def test_transforms(model, data):
     ys = jnp.stack([y, y[::-1], y])
     batched = jax.vmap(predict_independent, in_axes=(None, 0, 0))(model, us, ys)
     for i in range(3):
-        np.testing.assert_allclose(
-            batched[i], predict_independent(model, us[i], ys[i]), rtol=1e-12
-        )
+        np.testing.assert_allclose(batched[i], predict_independent(model, us[i], ys[i]), rtol=1e-12)
     jv = eqx.filter_jit(jax.vmap(predict_dependent, in_axes=(None, 0, 0)))(model, us, ys)
     np.testing.assert_allclose(jv[0], predict_dependent(model, u, y), rtol=1e-12)
     # grad through the free run

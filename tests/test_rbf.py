@@ -40,7 +40,10 @@ def test_matches_numpy(per_unit):
     for _ in range(5):
         x = rng.normal(size=3)
         y_ref, phi_ref = _numpy_rbf(
-            x, np.asarray(net.centres), np.asarray(net.widths), np.asarray(net.weights),
+            x,
+            np.asarray(net.centres),
+            np.asarray(net.widths),
+            np.asarray(net.weights),
             np.asarray(net.bias),
         )
         np.testing.assert_allclose(net(x), y_ref, rtol=1e-13, atol=1e-14)
@@ -73,7 +76,9 @@ def test_jit_vmap_grad():
     dsig = np.asarray(net.weights) * (phi * 2 * d2 / s**3)[None]
     np.testing.assert_allclose(
         jax.jacobian(lambda w: eqx.tree_at(lambda n: n.widths, net, w)(x))(net.widths),
-        dsig, rtol=1e-12, atol=1e-14,
+        dsig,
+        rtol=1e-12,
+        atol=1e-14,
     )
 
 

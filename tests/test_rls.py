@@ -78,8 +78,10 @@ def test_float32_paper_p0():
     sym = fit_rls(phi32, y32, mu=1.0, p0=1e8, sqrt=False)
     err_sym = np.abs(phi @ np.asarray(sym.w, np.float64) - pred_ref).max()
     scale = np.abs(y).max()
-    print(f"float32, H=250, P0=1e8: max prediction error vs float64: symmetric {err_sym:.2e}, "
-          f"square root {err_sqrt:.2e} (targets up to {scale:.2f})")
+    print(
+        f"float32, H=250, P0=1e8: max prediction error vs float64: symmetric {err_sym:.2e}, "
+        f"square root {err_sqrt:.2e} (targets up to {scale:.2f})"
+    )
     assert err_sqrt < 1e-2 * scale
     assert err_sym > 10 * err_sqrt
     # and with the paper's μ = 0.98
@@ -100,9 +102,7 @@ def test_init_and_update_pair():
     phi, y = np.array([1.0, 0.0, 2.0, 0.0]), np.array([1.0, -1.0])
     s1 = rls_update(s, phi, y)
     e = y - 1e-6 * phi.sum()
-    np.testing.assert_allclose(
-        s1.w, 1e-6 + np.outer(1e3 * phi, e) / (0.9 + 1e3 * 5.0), rtol=1e-13
-    )
+    np.testing.assert_allclose(s1.w, 1e-6 + np.outer(1e3 * phi, e) / (0.9 + 1e3 * 5.0), rtol=1e-13)
     # the μ argument overrides the state's
     s2 = rls_update(s, phi, y, mu=1.0)
     np.testing.assert_allclose(
@@ -145,8 +145,10 @@ def test_timing_250_units():
         t = time.perf_counter()
         fit_rls(phi, y).w.block_until_ready()
         times.append(time.perf_counter() - t)
-    print(f"RLS 251 features x 2070 samples x 4 outputs, float64: best {min(times)*1e3:.0f} ms, "
-          f"median {np.median(times)*1e3:.0f} ms")
+    print(
+        f"RLS 251 features x 2070 samples x 4 outputs, float64: best {min(times) * 1e3:.0f} ms, "
+        f"median {np.median(times) * 1e3:.0f} ms"
+    )
     assert min(times) < 1.0
 
 

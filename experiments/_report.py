@@ -1,0 +1,317 @@
+"""Figures and the Markdown report of `mvem-fdi reproduce` (paper figure numbers kept)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+import mvem_jax as mj  # noqa: E402
+from mvem_jax import atomic_write  # noqa: E402
+
+OUT_LABELS = ("speed [rpm]", "pressure [bar]", "temperature [K]", "AFR [-]")
+OUTPUTS = ("speed", "pressure", "temperature", "afr")
+CLASSES = ("no_fault", *mj.FAULT_NAMES)
+PAPER_TABLE5 = {"speed": 0.0038, "pressure": 0.0942, "temperature": 0.0027, "afr": 0.029}
+
+
+def _save(fig, out: Path, name: str, arrays: dict) -> str:
+    atomic_write(out / name, lambda tmp: fig.savefig(tmp, dpi=110, bbox_inches="tight",
+                                                      format="png"))
+    plt.close(fig)
+
+    def write_npz(tmp):
+        with open(tmp, "wb") as f:
+            np.savez(f, **{k: np.asarray(v) for k, v in arrays.items()})
+
+    atomic_write(out / (Path(name).stem + ".npz"), write_npz)
+    return name
+
+
+def _shade_faults(ax, labels, t):
+    for c in range(1, len(CLASSES)):
+        on = np.flatnonzero(labels == c)
+        if on.size:
+            ax.axvspan(t[on[0]], t[on[-1]] + (t[1] - t[0]), color=f"C{c}", alpha=0.12, lw=0)
+
+
+def write_figures(out, cfg, trajs, role, test_idx, diag, thresholds, model, table, cl,
+                  metrics) -> dict[str, str]:
+    figs = {}
+    i0 = test_idx[0]
+    t = np.asarray(trajs.time_s[i0])
+    k = np.arange(t.size) + 1  # the paper counts samples from 1
+    lab = np.asarray(trajs.label[i0])
+    lo, hi = np.asarray(thresholds.lower), np.asarray(thresholds.upper)
+
+    # Fig. 19: time distribution of the simulated faults (+ the throttle)
+    fig, ax = plt.subplots(2, 1, figsize=(9, 4.5), sharex=True)
+    ax[0].step(k, lab, where="post", color="k")
+    ax[0].set_yticks(range(len(CLASSES)), CLASSES, fontsize=7)
+    ax[0].set_title("Fig. 19: simulated faults of the test sequence (Table 4)")
+    ax[1].plot(k, np.asarray(trajs.throttle_deg[i0]), lw=0.8)
+    ax[1].set_ylabel("throttle [deg]")
+    ax[1].set_xlabel("sample")
+    figs["fig19"] = _save(fig, out, "fig19_fault_schedule.png",
+                          {"sample": k, "label": lab, "throttle": trajs.throttle_deg[i0]})
+
+    # Figs. 21-24: raw (scaled) prediction errors with the bands
+    raw = np.asarray(diag.raw[0])
+    fig, axs = plt.subplots(4, 1, figsize=(9, 8), sharex=True)
+    order = (3, 2, 1, 0)  # the paper: AFR (21), temperature (22), pressure (23), speed (24)
+    for a, i in zip(axs, order):
+        _shade_faults(a, lab, k)
+        a.plot(k, raw[:, i], lw=0.6)
+        a.axhline(lo[i], color="r", lw=0.8, ls="--")
+        a.axhline(hi[i], color="r", lw=0.8, ls="--")
+        a.set_ylabel(f"e {OUTPUTS[i]}\n(scaled)")
+    axs[0].set_title("Figs. 21-24: model prediction errors (raw, scaled) and detection bands")
+    axs[-1].set_xlabel("sample")
+    figs["fig21_24"] = _save(fig, out, "fig21_24_prediction_errors.png",
+                             {"sample": k, "raw": raw, "lower": lo, "upper": hi})
+
+    # Fig. 25: faults, filtered errors, epsilon
+    filt = np.asarray(diag.filtered[0])
+    fig, axs = plt.subplots(6, 1, figsize=(9, 10), sharex=True)
+    axs[0].step(k, lab, where="post", color="k")
+    axs[0].set_ylabel("(a) fault")
+    for a, i, letter in zip(axs[1:5], order, "bcde"):
+        _shade_faults(a, lab, k)
+        a.plot(k, filt[:, i], lw=0.8)
+        a.axhline(lo[i], color="r", lw=0.8, ls="--")
+        a.axhline(hi[i], color="r", lw=0.8, ls="--")
+        a.set_ylabel(f"({letter}) {OUTPUTS[i]}")
+    axs[5].plot(k, np.asarray(diag.norm[0]), lw=0.8, color="k")
+    axs[5].plot(k, np.asarray(diag.alarm[0]) * np.max(np.asarray(diag.norm[0])) * 1.05,
+                lw=0.5, color="r", label="alarm")
+    axs[5].set_ylabel("(f) ε")
+    axs[5].legend(loc="upper right", fontsize=7)
+    axs[0].set_title(f"Fig. 25: filtered prediction errors (μ = {cfg.filter_mu}) and ε (eq. 17)")
+    axs[-1].set_xlabel("sample")
+    figs["fig25"] = _save(fig, out, "fig25_filtered_errors.png",
+                          {"sample": k, "filtered": filt, "norm": diag.norm[0],
+                           "alarm": diag.alarm[0], "lower": lo, "upper": hi})
+
+    # Figs. 26-37: classifier outputs, raw and filtered
+    for kind, arr, fname in (("raw", diag.scores[0], "fig26_37_classifier_raw.png"),
+                             ("filtered", diag.scores_filtered[0],
+                              "fig26_37_classifier_filtered.png")):
+        arr = np.asarray(arr)
+        fig, axs = plt.subplots(7, 1, figsize=(9, 11), sharex=True)
+        for c, a in enumerate(axs):
+            _shade_faults(a, lab, k)
+            a.plot(k, arr[:, c], lw=0.6, color=f"C{c}")
+            a.axhline(cfg.isolation_threshold, color="r", lw=0.7, ls="--")
+            a.set_ylabel(CLASSES[c], fontsize=7)
+            a.set_ylim(-0.5, 1.5)
+        axs[0].set_title(f"Figs. 26-37: classifier outputs ({kind}); isolation threshold "
+                         f"{cfg.isolation_threshold}")
+        axs[-1].set_xlabel("sample")
+        figs[f"classifier_{kind}"] = _save(fig, out, fname, {"sample": k, "outputs": arr})
+
+    # confusion matrix heat map (paper sequence)
+    conf = np.array(metrics["isolation"]["confusion"], dtype=float)
+    fig, ax = plt.subplots(figsize=(6.5, 5.5))
+    im = ax.imshow(np.nan_to_num(conf), vmin=0, vmax=1, cmap="Blues")
+    for (r, c), v in np.ndenumerate(conf):
+        if np.isfinite(v) and v > 0.005:
+            ax.text(c, r, f"{v:.2f}", ha="center", va="center", fontsize=7,
+                    color="w" if v > 0.5 else "k")
+    ax.set_xticks(range(7), CLASSES, rotation=45, ha="right", fontsize=7)
+    ax.set_yticks(range(7), CLASSES, fontsize=7)
+    ax.set_xlabel("true class")
+    ax.set_ylabel("decided class")
+    ax.set_title("P(decided | true), paper sequence")
+    fig.colorbar(im, ax=ax, fraction=0.046)
+    figs["confusion"] = _save(fig, out, "confusion_matrix.png", {"confusion": conf})
+
+    # Figs. 14-17: model vs engine on held-out data (first 500 samples)
+    iv = role["val_clean"]
+    from fdi import inputs_of, predict_independent
+
+    yv = np.asarray(trajs.y_meas[iv])
+    yh = np.asarray(predict_independent(model, inputs_of(trajs)[iv], trajs.y_meas[iv]))
+    n = min(500, yv.shape[0])
+    fig, axs = plt.subplots(4, 1, figsize=(9, 8), sharex=True)
+    for i, a in enumerate(axs):
+        a.plot(np.arange(n) + 1, yv[:n, i], lw=0.9, label="engine (MVEM)")
+        a.plot(np.arange(n) + 1, yh[:n, i], lw=0.9, ls="--", label="independent RBF model")
+        a.set_ylabel(OUT_LABELS[i], fontsize=8)
+    axs[0].legend(fontsize=7)
+    axs[0].set_title("Figs. 14-17: engine vs free-run RBF model, held-out data")
+    axs[-1].set_xlabel("sample")
+    figs["fig14_17"] = _save(fig, out, "fig14_17_model_vs_engine.png",
+                             {"engine": yv[:n], "model": yh[:n]})
+
+    # Table 2 and Table 5 comparisons
+    ff = metrics["feedforward"]
+    fig, axs = plt.subplots(1, 2, figsize=(10, 3.6))
+    a = [r["throttle_deg"] for r in ff]
+    axs[0].plot(a, [1e3 * r["fuel_kg_s"] for r in ff], "o-", label="this model")
+    axs[0].plot(a, [1e3 * r["paper_fuel_kg_s"] for r in ff], "x--", label="paper Table 2")
+    axs[0].set_xlabel("throttle [deg]")
+    axs[0].set_ylabel("fuel for AFR 14.7 [g/s]")
+    axs[0].legend(fontsize=8)
+    axs[0].set_title("Table 2")
+    mae = metrics["model"]["mae_scaled"]
+    x = np.arange(4)
+    axs[1].bar(x - 0.2, [mae[o] for o in OUTPUTS], 0.4, label="ours (RLS)")
+    axs[1].bar(x + 0.2, [PAPER_TABLE5[o] for o in OUTPUTS], 0.4, label="paper Table 5")
+    axs[1].set_yscale("log")
+    axs[1].set_xticks(x, OUTPUTS)
+    axs[1].set_ylabel("free-run MAE (scaled)")
+    axs[1].legend(fontsize=8)
+    axs[1].set_title("Table 5")
+    figs["tables"] = _save(fig, out, "table2_table5.png",
+                           {"ff": np.array([[r["throttle_deg"], r["fuel_kg_s"],
+                                             r["paper_fuel_kg_s"]] for r in ff])})
+
+    # Fig. 11/12: the staircase and the closed-loop AFR (steady and empty-film starts)
+    fig, axs = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
+    tt = np.asarray(cl.time_s[0])
+    axs[0].step(tt, np.asarray(cl.throttle_deg[0]), where="post")
+    axs[0].set_ylabel("throttle [deg]")
+    axs[0].set_title("Figs. 11-12: staircase throttle and closed-loop AFR")
+    axs[1].plot(tt, np.asarray(cl.afr_instant[1]), lw=0.8, label="empty-film start (instant)")
+    axs[1].plot(tt, np.asarray(cl.y_meas[0, :, 3]), lw=0.9, label="steady start (EGO sensor)")
+    axs[1].axhline(14.7, color="k", lw=0.5, ls=":")
+    pk = metrics["closed_loop"]["first_step_overshoot_pct"]
+    axs[1].annotate(f"+{pk:.1f} %", (tt[np.argmax(np.asarray(cl.afr_instant[1]))],
+                                     float(np.max(np.asarray(cl.afr_instant[1])))),
+                    textcoords="offset points", xytext=(10, -5), fontsize=8)
+    axs[1].set_ylabel("AFR")
+    axs[1].set_xlabel("time [s]")
+    axs[1].legend(fontsize=7)
+    figs["fig11_12"] = _save(fig, out, "fig11_12_closed_loop.png",
+                             {"t": tt, "throttle": cl.throttle_deg[0],
+                              "afr_empty": cl.afr_instant[1], "afr_steady": cl.y_meas[0, :, 3]})
+    return figs
+
+
+def _fmt(v, nd=3):
+    if v is None:
+        return "–"
+    if isinstance(v, bool):
+        return "yes" if v else "**no**"
+    return f"{v:.{nd}f}"
+
+
+def write_report(out: Path, cfg, m: dict, figs: dict) -> None:
+    L = []
+    w = L.append
+    w("# mvem-fdi: reproduction of *Failure detection of closed-loop systems and application "
+      "to SI engines*\n")
+    w(f"Package version {m['version']}, seed {m['seed']}{' (quick mode)' if m['quick'] else ''}."
+      " Every number below was computed by this run; `metrics.json` holds them all.\n")
+    w("## Protocol\n")
+    p = m["protocol"]
+    w(f"- Engine: Hendricks MVEM (1.275 L parameter set of `mvem.md`), closed loop: "
+      "model-calibrated feed-forward table + the paper's eq. 11 PID on the EGO-sensor AFR, "
+      f"sampled at {cfg.dt} s (every data set; the paper's 0.02 s fault data would need a "
+      "second model).")
+    w(f"- Sensor noise: {cfg.noise:.1%} relative std on all four sensors (the paper gives no "
+      "level). Modelling data: RAS throttle in [20, 60]° plus a PRBS of "
+      f"±{cfg.prbs_amplitude:g} kg/s on the fuel; {cfg.n_samples} samples.")
+    w(f"- Model: {cfg.hidden} Gaussian units, regressors `{cfg.spec}`, K-means centres, "
+      f"p-nearest width ×{cfg.width_scale}, RLS with μ = {cfg.rls_mu}, P(0) = 1e8·I.")
+    w(f"- Residuals: scaled modelling errors (eq. 14 ranges), low-pass μ = {cfg.filter_mu} "
+      f"(eq. 16); bands from pooled fault-free filtered residuals: {m['thresholds']['rule']};"
+      f" alarm after {cfg.n_consecutive} consecutive samples outside a band.")
+    w(f"- Scoring (metrics.md): per-sample rates, warm-up {p['warmup_samples']} samples, grace "
+      f"{p['grace_samples']} samples after each fault window; detection window = fault window "
+      "+ grace; isolation per event over the fault window.")
+    w(f"- Classifier: 4 inputs (scaled raw modelling errors), 7 outputs, K-means centres, "
+      f"p-nearest width, RLS μ = 1, P(0) = 1e5·I; hidden units chosen on validation sets: "
+      f"{m['isolation']['hidden']} (accuracy by candidate: "
+      + ", ".join(f"{k}: {v:.3f}" for k, v in m['isolation']['validation_accuracy'].items())
+      + f"); outputs filtered like the residuals; isolation threshold "
+      f"{cfg.isolation_threshold}.\n")
+
+    w("## Table 2: feed-forward table\n")
+    w("| throttle [deg] | gain k | fuel, this model [kg/s] | paper [kg/s] | diff % |")
+    w("|---|---|---|---|---|")
+    for r in m["feedforward"]:
+        w(f"| {r['throttle_deg']:.0f} | {r['gain_k']:.4e} | {r['fuel_kg_s']:.7f} | "
+          f"{r['paper_fuel_kg_s']:.7f} | {r['diff_pct']:+.2f} |")
+    c = m["closed_loop"]
+    w(f"\nClosed loop (staircase): AFR at the end of each step "
+      + ", ".join(f"{v:.3f}" for v in c["afr_end_of_step"])
+      + f"; max |AFR − 14.7| settled {c['afr_max_abs_error_settled']:.3f}; empty-film start "
+      f"overshoot {c['first_step_overshoot_pct']:.1f} % (paper: about 38 %).\n")
+    w(f"![closed loop]({figs['fig11_12']})\n")
+
+    w("## Tables 3 and 4: faults and the test sequence\n")
+    w("| fault | magnitude (signed fraction) | samples (1-based) |")
+    w("|---|---|---|")
+    from fdi import TABLE4_ONSETS
+
+    for name, k in TABLE4_ONSETS:
+        w(f"| {name} | {mj.PAPER_MAGNITUDES[name]:+.2f} | {k + 1}–{k + 50} |")
+    w(f"\n![fault schedule]({figs['fig19']})\n")
+
+    w("## Table 5: model accuracy (free-run MAE, scaled)\n")
+    mm = m["model"]
+    w("| output | ours (RLS, free run) | ours, one-step (dependent) | ours, noisy validation |"
+      + "".join(f" {k} |" for k in mm["variants"]) + " paper Table 5 |")
+    w("|---" * (5 + len(mm["variants"])) + "|")
+    for o in OUTPUTS:
+        w(f"| {o} | {mm['mae_scaled'][o]:.4f} | {mm['mae_scaled_dependent'][o]:.4f} | "
+          f"{mm['mae_scaled_noisy_validation'][o]:.4f} |"
+          + "".join(f" {v[o]:.4f} |" for v in mm["variants"].values())
+          + f" {PAPER_TABLE5[o]} |")
+    w(f"\n{mm['protocol']}. The paper's text gives the AFR MAE as 0.0029 in section 4.3 and "
+      "0.029 in Table 5.\n")
+    w(f"![model vs engine]({figs['fig14_17']})\n\n![tables]({figs['tables']})\n")
+
+    w("## Detection and isolation\n")
+    w("Per event on the paper sequence (seed 0 of the test sequence) and on the fresh seeds:\n")
+    w("| sequence | fault | detected | delay [s] | TDR | isolated | isolation delay [s] |")
+    w("|---|---|---|---|---|---|---|")
+    for j, s in enumerate(m["seeds"]):
+        for name, d in s["detection"]["per_fault"].items():
+            iso = s["isolation"]["per_fault"][name]
+            w(f"| {'paper' if j == 0 else 'seed ' + str(s['seed'])} | {name} | "
+              f"{_fmt(d['detected'])} | {_fmt(d['delay_s'], 1)} | {_fmt(d['tdr'], 2)} | "
+              f"{_fmt(iso['isolated'])} | {_fmt(iso['delay_s'], 1)} |")
+    w("\n| sequence | false-alarm rate | true-detection rate | isolation accuracy |")
+    w("|---|---|---|---|")
+    for j, s in enumerate(m["seeds"]):
+        d = s["detection"]
+        w(f"| {'paper' if j == 0 else 'seed ' + str(s['seed'])} | "
+          f"{d['false_alarm_rate']:.4f} | {d['true_detection_rate']:.3f} | "
+          f"{_fmt(s['isolation']['accuracy'])} |")
+    sm = m["summary"]
+    w(f"\nOver {sm['n_sequences']} sequences: every fault detected: "
+      f"{_fmt(sm['all_detected'])}; every fault isolated: {_fmt(sm['all_isolated'])}; max "
+      f"FAR {sm['max_far']:.4f}; mean isolation accuracy {sm['mean_isolation_accuracy']:.3f}.\n")
+    pb = m["paper_thresholds"][0]["detection"]
+    w(f"With the paper's hand-chosen bands (speed ±0.008, pressure −0.018/+0.065, temperature "
+      f"±0.01, AFR −0.06/+0.18) on the same residuals, the paper sequence gives FAR "
+      f"{pb['false_alarm_rate']:.4f} and detects "
+      + ", ".join(f"{n}: {_fmt(v['detected'])}" for n, v in pb["per_fault"].items())
+      + ": hand-chosen constants do not carry over to another model's residuals, which is "
+      "why the pipeline derives its bands from fault-free data.\n")
+    w(f"![prediction errors]({figs['fig21_24']})\n\n![filtered errors]({figs['fig25']})\n")
+    w("### Isolation\n")
+    w(f"Confusion matrix P(decided | true), paper sequence (columns = true class):\n")
+    w("| decided \\ true | " + " | ".join(CLASSES) + " |")
+    w("|---" * 8 + "|")
+    for i, row in enumerate(m["isolation"]["confusion"]):
+        w(f"| {CLASSES[i]} | " + " | ".join(_fmt(v, 2) for v in row) + " |")
+    w(f"\n![confusion]({figs['confusion']})\n\n![classifier raw]({figs['classifier_raw']})\n\n"
+      f"![classifier filtered]({figs['classifier_filtered']})\n")
+    w("## Timings\n")
+    w("| stage | s |")
+    w("|---|---|")
+    for k, v in m.get("timings_s", {}).items():
+        w(f"| {k} | {v:.1f} |")
+    text = "\n".join(L) + "\n"
+
+    def write(tmp):
+        Path(tmp).write_text(text)
+
+    atomic_write(out / "report.md", write)

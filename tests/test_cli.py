@@ -1,0 +1,197 @@
+"""The `mvem-fdi` command line, in-process through `experiments.cli.main` (short runs)."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+import mvem_jax as mj
+from experiments.cli import main
+
+COLUMNS = ["time_s", "throttle_deg", "fuel_kg_s", "speed_rpm", "pressure_bar", "temperature_k",
+           "afr", "true_speed_rpm", "true_pressure_bar", "true_temperature_k", "true_afr",
+           "fault"]
+PRBS_ARGS = ["simulate", "--schedule", "prbs", "--samples", "50", "--fault",
+             "air_leak:0.1@1-3", "--noise", "0.002", "--seed", "3"]
+
+
+def _write_csv(path, header, rows):
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(rows)
+    return str(path)
+
+
+def _bits(a):
+    """An array's dtype, shape and raw bytes: equal means equal bit for bit (NaNs too)."""
+    a = np.asarray(a)
+    return a.dtype.str, a.shape, a.tobytes()
+
+
+# --------------------------------------------------------------------------- calibrate
+
+
+def test_calibrate_json_and_table(tmp_path, capsys):
+    out = tmp_path / "ff.json"
+    assert main(["calibrate", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    rows = json.loads(out.read_text())["feedforward"]
+    assert len(rows) == 9
+    np.testing.assert_allclose([r["throttle_deg"] for r in rows], np.arange(20, 61, 5.0))
+    for r in rows:
+        assert r["fuel_kg_s"] > 0 and r["afr"] == 14.7
+    np.testing.assert_allclose([r["fuel_kg_s"] for r in rows],
+                               np.asarray(mj.calibrate_feedforward(mj.EngineParams()).fuel_kg_s),
+                               rtol=1e-12)
+    # the printed table: the paper's Table 2 value and the diff % on each row
+    lines = {float(ln.split()[0]): ln.split() for ln in printed.splitlines()
+             if ln.split() and ln.split()[0].replace(".", "").isdigit()}
+    assert sorted(lines) == [r["throttle_deg"] for r in rows]
+    for r, paper in zip(rows, mj.PAPER_TABLE2_FUEL):
+        cols = lines[r["throttle_deg"]]
+        assert float(cols[3]) == paper and r["paper_fuel_kg_s"] == paper
+        assert float(cols[4]) == pytest.approx(r["diff_pct"], abs=0.006)
+    assert lines[40.0][3:] == ["0.0028948", "-0.07"]
+    assert round(rows[4]["diff_pct"], 2) == -0.07
+    assert f"wrote {out}" in printed
+
+
+# --------------------------------------------------------------------------- simulate
+
+
+def test_simulate_staircase_csv(tmp_path):
+    out = tmp_path / "stair.csv"
+    assert main(["simulate", "--schedule", "staircase", "--out", str(out)]) == 0
+    with open(out, newline="") as f:
+        header = next(csv.reader(f))
+    assert header[:12] == COLUMNS  # architecture order, extras after
+    data = mj.read_dataset(out)
+    n = len(data["time_s"])
+    assert n == 180  # the staircase's own length
+    np.testing.assert_allclose(data["time_s"], 0.1 * np.arange(n), atol=1e-12)
+    np.testing.assert_array_equal(data["throttle_deg"], np.repeat(np.arange(20, 61, 5.0), 20))
+    assert set(data["fault"]) == {"no_fault"}
+    # healthy and noise-free: measured = true
+    for c in ("speed_rpm", "pressure_bar", "temperature_k", "afr"):
+        np.testing.assert_array_equal(data[c], data["true_" + c])
+    meta = json.loads((tmp_path / "stair.csv.json").read_text())
+    assert meta["schedule"] == "staircase" and meta["loop"] == "closed"
+    assert meta["samples"] == 180 and meta["dt"] == 0.1
+
+
+def test_simulate_prbs_npz_fault_and_regeneration(tmp_path):
+    a, b = tmp_path / "a.npz", tmp_path / "b.npz"
+    assert main([*PRBS_ARGS, "--out", str(a)]) == 0
+    assert main([*PRBS_ARGS, "--out", str(b)]) == 0
+    with np.load(a) as za, np.load(b) as zb:
+        da, db = dict(za), dict(zb)
+    assert list(da)[:12] == COLUMNS
+    t = da["time_s"]
+    assert t.shape == (50,)
+    in_window = (t >= 1.0) & (t < 3.0)
+    assert in_window.sum() == 20
+    np.testing.assert_array_equal(da["fault"], np.where(in_window, "air_leak", "no_fault"))
+    # noise is on: measured differs from true
+    assert np.any(da["speed_rpm"] != da["true_speed_rpm"])
+    # the same arguments regenerate the dataset bit for bit
+    assert list(da) == list(db)
+    for k in da:
+        assert _bits(da[k]) == _bits(db[k]), k
+    meta = json.loads((tmp_path / "a.npz.json").read_text())
+    assert meta["seed"] == 3 and meta["noise"] == 0.002 and meta["samples"] == 50
+    assert meta["faults"] == {"air_leak": [0.1, 1.0, 3.0]}
+    assert meta["schedule"] == "prbs"
+
+
+def test_side_car_records_the_command(tmp_path):
+    out = tmp_path / "s.csv"
+    args = ["simulate", "--schedule", "staircase", "--out", str(out)]  # compiled above
+    assert main(args) == 0
+    assert json.loads((tmp_path / "s.csv.json").read_text())["command"] == args
+
+
+def test_simulate_inputs_open_loop(tmp_path):
+    n = 30
+    t = 0.1 * np.arange(n)
+    throttle = np.where(t < 1.0, 30.0, 35.0)
+    fuel = np.where(t < 1.0, 2.0e-3, 2.4e-3)
+    src = _write_csv(tmp_path / "in.csv", ["time_s", "throttle_deg", "fuel_kg_s"],
+                     [[repr(float(v)) for v in row] for row in zip(t, throttle, fuel)])
+    out = tmp_path / "open.csv"
+    assert main(["simulate", "--inputs", src, "--out", str(out)]) == 0
+    data = mj.read_dataset(out)
+    np.testing.assert_allclose(data["time_s"], t, atol=1e-12)
+    np.testing.assert_array_equal(data["throttle_deg"], throttle)
+    np.testing.assert_array_equal(data["fuel_kg_s"], fuel)  # replayed, not computed
+    assert not any(c.startswith("pid_") for c in data)
+    meta = json.loads((tmp_path / "open.csv.json").read_text())
+    assert meta["loop"] == "open" and meta["inputs"] == src
+    assert meta["dt"] == pytest.approx(0.1, abs=1e-12)
+
+
+def test_simulate_inputs_closed_loop(tmp_path):
+    n = 180  # the staircase's length and dt: reuses its compiled rollout
+    t = 0.1 * np.arange(n)
+    throttle = np.where(t < 1.0, 30.0, 35.0)
+    src = _write_csv(tmp_path / "in.csv", ["time_s", "throttle_deg"],
+                     [[repr(float(v)) for v in row] for row in zip(t, throttle)])
+    out = tmp_path / "closed.npz"
+    assert main(["simulate", "--inputs", src, "--out", str(out)]) == 0
+    data = mj.read_dataset(out)
+    np.testing.assert_array_equal(data["throttle_deg"], throttle)
+    # the fuel is the controller's: FF table + the (weak) PID
+    ff = np.asarray(mj.calibrate_feedforward(mj.EngineParams())(throttle))
+    np.testing.assert_allclose(data["pid_feedforward"], ff, rtol=1e-12)
+    np.testing.assert_allclose(data["fuel_kg_s"], ff, rtol=1e-2)
+    meta = json.loads((tmp_path / "closed.npz.json").read_text())
+    assert meta["loop"] == "closed"
+
+
+# --------------------------------------------------------------------------- errors
+
+
+def _bad_spacing(tmp_path):
+    return _write_csv(tmp_path / "spacing.csv", ["time_s", "throttle_deg"],
+                      [["0.0", "30"], ["0.1", "30"], ["0.3", "30"], ["0.4", "30"]])
+
+
+def _missing_column(tmp_path):
+    return _write_csv(tmp_path / "nocol.csv", ["time_s", "fuel_kg_s"],
+                      [["0.0", "0.002"], ["0.1", "0.002"]])
+
+
+@pytest.mark.parametrize("make_args, expected", [
+    (lambda p: ["--fault", "air_leak=0.1", "--out", f"{p}/x.csv"],
+     ["--fault 'air_leak=0.1'", "NAME:MAG@START-END"]),
+    (lambda p: ["--fault", "air_leek:0.1@1-2", "--out", f"{p}/x.csv"],
+     ["unknown fault name 'air_leek'", "air_leak"]),
+    (lambda p: ["--inputs", _bad_spacing(p), "--out", f"{p}/x.csv"],
+     ["spacing.csv", "time_s", "equally spaced"]),
+    (lambda p: ["--inputs", _missing_column(p), "--out", f"{p}/x.csv"],
+     ["nocol.csv", "missing column(s) ['throttle_deg']"]),
+    (lambda p: ["--inputs", f"{p}/absent.csv", "--out", f"{p}/x.csv"],
+     ["absent.csv", "does not exist"]),
+    (lambda p: ["--schedule", "staircase", "--out", f"{p}/x.txt"],
+     ["--out", "x.txt", ".csv or .npz"]),
+], ids=["fault-spec", "fault-name", "csv-spacing", "csv-column", "csv-missing", "out-suffix"])
+def test_simulate_errors_exit_2(tmp_path, capsys, make_args, expected):
+    args = ["simulate", *make_args(tmp_path)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("mvem-fdi simulate: error:"), err
+    for text in expected:
+        assert text in err, (text, err)
+    assert not (tmp_path / "x.csv").exists() and not (tmp_path / "x.txt").exists()
+
+
+def test_argparse_errors_exit_2(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["simulate", "--schedule", "zigzag", "--out", "x.csv"])
+    assert e.value.code == 2
+    assert "--schedule" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["simulate", "--schedule", "staircase"])  # --out is required
+    assert e.value.code == 2
+    assert "--out" in capsys.readouterr().err
