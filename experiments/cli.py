@@ -13,9 +13,23 @@ FAULT_SPEC = re.compile(r"^(?P<name>[a-z_]+):(?P<mag>[-+]?[0-9.eE+-]+)"
 
 
 def _x64():
+    """float64 for the command line (the library leaves this to its caller), and JAX's
+    persistent compilation cache, so a second run skips most compilation
+    (MVEM_FDI_CACHE=off disables it)."""
+    import os
+
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    cache = os.environ.get("MVEM_FDI_CACHE", os.path.join(os.path.expanduser("~"), ".cache",
+                                                          "mvem-fdi", "jax"))
+    if cache.lower() not in ("off", "0", "none", ""):
+        try:
+            os.makedirs(cache, exist_ok=True)
+            jax.config.update("jax_compilation_cache_dir", cache)
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        except OSError:
+            pass  # an unwritable home only costs compile time
 
 
 def parse_fault(text: str) -> tuple[str, tuple[float, float, float]]:
@@ -105,6 +119,14 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def cmd_reproduce(args) -> int:
+    _x64()
+    from . import reproduce
+
+    m = reproduce.main(quick=args.quick, seed=args.seed, out_dir=args.out)
+    return 0 if m["summary"]["all_detected"] else 1
+
+
 def _controller(mj, params, gains: str):
     table = mj.calibrate_feedforward(params)
     if gains == "tuned":
@@ -117,6 +139,14 @@ def _controller(mj, params, gains: str):
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mvem-fdi", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("reproduce", help="the paper end to end: figures, report.md, "
+                       "metrics.json")
+    r.add_argument("--out", required=True, help="output directory")
+    r.add_argument("--quick", action="store_true", help="a fast run (fewer seeds and "
+                   "classifier candidates) with the same protocol")
+    r.add_argument("--seed", type=int, default=0)
+    r.set_defaults(func=cmd_reproduce)
 
     c = sub.add_parser("calibrate", help="the feed-forward table (the paper's Table 2)")
     c.add_argument("--out", help="write the `feedforward` list as JSON")

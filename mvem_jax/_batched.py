@@ -1,29 +1,41 @@
 """A batched closed-loop rollout for sweeps: many scenarios as one structure of arrays.
 
-`simulate_closed_loop` acts on one scenario and a sweep `vmap`s it; inside, every
-0.1-s sample is its own `diffeqsolve` with `StepTo`, and under `vmap` Diffrax's loop
-bookkeeping (step-size controller, saving, result codes, the `while_loop` that runs in
-lockstep) is paid per RK4 step on top of the four right-hand-side evaluations. Here the
-batch is laid out as one `EngineState` of (B,) arrays; the library's own vector field,
-sensors and PID act on it elementwise; a `lax.scan` runs over controller samples and a
-`fori_loop` over the RK4 substeps of each sample calls `FusedRK4.step` directly (the same
-fused update as the fast path, without the loop machinery around it). Same physics, same
-step count and the same time grid as `simulate_closed_loop(..., integrator=Integrator())`,
-so both agree to rounding; the accuracy contract (mvem.md section 11) is checked against
-the adaptive path in `tests/test_batched.py`.
+`simulate_closed_loop` acts on one scenario and a sweep `vmap`s it. This module runs
+the same closed loop (the library's `vector_field`, sensors, feed-forward table, PID and
+`FusedRK4` update, on the same time grid) for a batch laid out for the CPU:
+
+- **Structure of arrays, one array**: the state is a (7, b) array, one row per
+  `EngineState` field. The library's vector field acts on it elementwise (it is
+  written for scalars and broadcasts); XLA then fuses each right-hand side into ~4
+  loops, against ~8 for a pytree of seven (b,) arrays or `vmap`'s default layout.
+- **Cache-sized blocks**: the batch is cut into blocks of `block_size` scenarios and
+  the whole rollout of one block runs before the next (`lax.map`), so the RK4 stages of
+  a block stay in L1. On the 2-core Xeon this was worth ~1.5× in float32 (block 128
+  against 1024 scenarios at once); float64 is flat in the block size.
+- **No loop machinery per RK4 step**: a `lax.scan` over controller samples and a
+  `fori_loop` over the substeps of each sample call `FusedRK4.step` directly
+  (`simulate_closed_loop` goes through one `diffeqsolve(StepTo)` per sample, whose
+  bookkeeping is paid per step under `vmap`).
+- **Several devices**: `mesh` (a 1-D `jax.sharding.Mesh`) runs the blocks of each
+  device's share under `shard_map`; scenarios never communicate.
 
 Parameters and the controller are shared by the whole batch (scalars); schedules,
 fuel excitation, faults and noise keys are per scenario. For a batch of different
-engines, `vmap` the per-scenario `simulate_closed_loop` instead.
+engines, `vmap` the per-scenario `simulate_closed_loop` instead. Results agree with
+`vmap(simulate_closed_loop)` on the fast path to rounding (`tests/test_batched.py`),
+and so meet the accuracy contract of mvem.md section 11 against the adaptive path.
 """
 
 from __future__ import annotations
+
+import math
 
 import diffrax as dfx
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import PartitionSpec
 
 from ._checks import check_dt, check_throttle, is_traced
 from ._closed_loop import STARTS, Controller
@@ -38,11 +50,13 @@ from ._trajectory import Trajectory, all_finite, fault_label
 from ._vector_field import flows, vector_field
 
 RECORDS = ("outputs", "full")
+DEFAULT_BLOCK_SIZE = 128
 # Newton tolerances for the initial steady state. The library default (1e-10, 1e-12) is
 # out of reach in float32 (the root finder runs to max_steps and reports failure although
-# the state is right to ~1e-7); these reach float32 rounding and are still checked by
-# `steady_state`'s own residual test.
-_STEADY_TOL = {np.dtype("float32"): (1e-5, 1e-4), np.dtype("float64"): (1e-10, 1e-12)}
+# the state is right to ~1e-7); these stop at float32 rounding, and `steady_state` still
+# applies its own residual test.
+_STEADY_TOL = {np.dtype("float32"): (1e-5, 1e-4)}
+_STEADY_TOL_DEFAULT = (1e-10, 1e-12)
 
 
 def simulate_closed_loop_batch(
@@ -60,7 +74,9 @@ def simulate_closed_loop_batch(
     noise=0.0,
     key=None,
     record: str = "outputs",
+    block_size: int = DEFAULT_BLOCK_SIZE,
     unroll: int = 1,
+    mesh: jax.sharding.Mesh | None = None,
 ) -> Trajectory:
     """A batch of closed-loop scenarios in one structure-of-arrays rollout.
 
@@ -70,19 +86,23 @@ def simulate_closed_loop_batch(
       `None` (0).
     - `dt` [s], `t0` [s], `start`, `options`: as in `simulate_closed_loop`.
     - `faults`: a `FaultSet` with fields (B, 6), or (6,) for the whole batch.
-    - `integrator`: must be the fast path (`method="fast"`); its `steps_per_second`
-      sets the RK4 substeps per sample exactly as in `simulate_closed_loop`.
+    - `integrator`: the fast path (`method="fast"`); its `steps_per_second` sets the
+      RK4 substeps per sample exactly as in `simulate_closed_loop`.
     - `noise`: relative sensor noise (scalar or (4,)); `key`: a (B,) array of
-      `jax.random` keys (one per scenario, as `vmap` over `simulate_closed_loop` would
-      take) or `None` (noise off).
+      `jax.random` keys, one per scenario (as `vmap` over `simulate_closed_loop` takes
+      them), or `None` (noise off).
     - `record`: `"outputs"` (default: `time_s`, `throttle_deg`, `fuel_kg_s`, `y_meas`,
       `y_true`, `afr_instant`, `label`, `ok`; `active`, `state` and `controller` are
-      `None`, which keeps memory at 8192 × 2070 samples reasonable) or `"full"` (every
-      field of the per-scenario `Trajectory`).
-    - `unroll`: unrolling of the substep loop (an int ≥ 1, or `True` for all of it).
+      `None`, which keeps 8192 × 2070 samples in memory) or `"full"` (every field of
+      the per-scenario `Trajectory`).
+    - `block_size`: scenarios integrated together (static; a performance knob, the
+      result does not depend on it). The batch is padded to whole blocks.
+    - `unroll`: unrolling of the RK4 substep loop (static int ≥ 1).
+    - `mesh`: a 1-D `jax.sharding.Mesh` to spread the batch over its devices, or
+      `None` (one device).
 
     **Returns:** a `Trajectory` whose fields have a leading batch axis (B, N, ...), as
-    `vmap(simulate_closed_loop)` would give; `ok` (B,) flags failed scenarios.
+    `vmap(simulate_closed_loop)` gives; `ok` (B,) flags failed or non-finite scenarios.
     """
     dt = check_dt(dt)
     if start not in STARTS:
@@ -92,11 +112,15 @@ def simulate_closed_loop_batch(
     if integrator.method != "fast":
         raise ValueError("simulate_closed_loop_batch runs the fixed-step fast path only; "
                          "use simulate_closed_loop for integrator.method='accurate'")
-    if not (unroll is True or (isinstance(unroll, int) and unroll >= 1)):
-        raise ValueError(f"unroll must be an int >= 1 or True, got {unroll!r}")
-    if jnp.ndim(throttle_deg) != 2 or jnp.shape(throttle_deg)[1] < 1:
-        raise ValueError("throttle_deg must be 2-D (batch, samples) with >= 1 sample, got "
-                         f"shape {jnp.shape(throttle_deg)}")
+    for name, v in (("block_size", block_size), ("unroll", unroll)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+    if mesh is not None and len(mesh.axis_names) != 1:
+        raise ValueError(f"mesh must be 1-D (one axis to shard scenarios over), got axes "
+                         f"{mesh.axis_names}")
+    if jnp.ndim(throttle_deg) != 2 or 0 in jnp.shape(throttle_deg):
+        raise ValueError("throttle_deg must be 2-D (batch, samples) with >= 1 scenario and "
+                         f"sample, got shape {jnp.shape(throttle_deg)}")
     if fuel_offset_kg_s is None:
         fuel_offset_kg_s = jnp.zeros(jnp.shape(throttle_deg))
     if jnp.shape(fuel_offset_kg_s) != jnp.shape(throttle_deg):
@@ -113,37 +137,98 @@ def simulate_closed_loop_batch(
     if key is not None and jnp.shape(key)[:1] != (batch,):
         raise ValueError(f"key must be a ({batch},) array of keys, one per scenario, got "
                          f"shape {jnp.shape(key)}")
+    n_dev = 1 if mesh is None else mesh.devices.size
+    per_dev = math.ceil(batch / n_dev)
+    block = min(block_size, per_dev)
+    padded = n_dev * block * math.ceil(per_dev / block)
     return _rollout(params, controller, jnp.asarray(throttle_deg, dtype),
                     jnp.asarray(fuel_offset_kg_s, dtype), dt, jnp.asarray(t0, dtype), faults,
-                    start, options, integrator.substeps(dt), noise, key, record, unroll)
+                    start, options, integrator.substeps(dt), noise, key, record, block,
+                    padded, unroll, mesh)
 
 
-def _initial_state(params, controller, throttle0, fuel0, active0, start, options):
-    rtol, atol = _STEADY_TOL.get(np.dtype(throttle0.dtype), _STEADY_TOL[np.dtype("float64")])
-    ss = jax.vmap(lambda a, u, f: steady_state(params, a, u, active=f, options=options,
-                                               rtol=rtol, atol=atol, throw=False))(
-        throttle0, fuel0, active0)
-    y0 = ss.state
-    if start == "empty_film":
-        y0 = eqx.tree_at(lambda s: s.m_ff, y0, jnp.zeros_like(y0.m_ff))
-    return y0, ss.success
+def batch_substeps(dt: float, integrator: Integrator = Integrator()) -> int:
+    """RK4 steps per controller sample (the same count as `simulate_closed_loop`)."""
+    return integrator.substeps(check_dt(dt))
+
+
+# --------------------------------------------------------------------- the kernel
+
+
+def _stack(y: EngineState):
+    return jnp.stack(jax.tree.leaves(y))
+
+
+def _unstack(y) -> EngineState:
+    return EngineState(*y)
+
+
+def _stacked_vector_field(t, y, args):
+    """The library's `vector_field` on a (7, b) state array."""
+    return _stack(vector_field(t, _unstack(y), args))
+
+
+def _pad_rows(x, rows: int):
+    """Pad the leading (batch) axis to `rows` by repeating the last scenario."""
+    extra = rows - x.shape[0]
+    if extra == 0:
+        return x
+    return jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)], axis=0)
 
 
 @eqx.filter_jit
 def _rollout(params, controller, throttle, offset, dt, t0, faults, start, options, n_sub,
-             noise, keys, record, unroll):
-    n = throttle.shape[1]
+             noise, keys, record, block, padded, unroll, mesh):
+    batch, n = throttle.shape
+    pad = lambda x: _pad_rows(x, padded)
+    scen = (pad(throttle), pad(offset), jax.tree.map(pad, faults),
+            None if keys is None else pad(keys))
+    shared = (params, controller, t0, noise)
+
+    def per_device(shared, scen):
+        params, controller, t0, noise = shared
+        throttle, offset, faults, keys = scen
+        n_blocks = throttle.shape[0] // block
+        to_blocks = lambda x: x.reshape((n_blocks, block) + x.shape[1:])
+        out = jax.lax.map(
+            lambda s: _rollout_block(params, controller, *s, dt, t0, start, options, n_sub,
+                                     noise, record, unroll),
+            jax.tree.map(to_blocks, (throttle, offset, faults, keys)))
+        return jax.tree.map(lambda x: x.reshape((n_blocks * block,) + x.shape[2:]), out)
+
+    if mesh is None:
+        out = per_device(shared, scen)
+    else:
+        spec = PartitionSpec(mesh.axis_names[0])
+        out = jax.shard_map(per_device, mesh=mesh, in_specs=(PartitionSpec(), spec),
+                            out_specs=spec, check_vma=False)(shared, scen)
+    out = jax.tree.map(lambda x: x[:batch], out)
+    times = t0 + dt * jnp.arange(n, dtype=throttle.dtype)
+    return eqx.tree_at(lambda tr: (tr.time_s, tr.throttle_deg), out,
+                       (jnp.broadcast_to(times, throttle.shape), throttle),
+                       is_leaf=lambda x: x is None)
+
+
+def _rollout_block(params, controller, throttle, offset, faults, keys, dt, t0, start,
+                   options, n_sub, noise, record, unroll) -> Trajectory:
+    """The closed loop of one block of b scenarios, state (7, b), time-major inside."""
+    b, n = throttle.shape
     dtype = throttle.dtype
     times = t0 + dt * jnp.arange(n, dtype=dtype)
-    # Time-major inputs: one (B,) row per sample for the scan.
-    throttle_t, offset_t = throttle.T, offset.T
+    throttle_t, offset_t = throttle.T, offset.T  # one (b,) row per sample for the scan
     fuel0 = jnp.maximum(controller.table(throttle_t[0]) + offset_t[0], 0.0)
-    y0, ok0 = _initial_state(params, controller, throttle_t[0], fuel0, faults.active(t0),
-                             start, options)
-    term = dfx.ODETerm(vector_field)
+
+    rtol, atol = _STEADY_TOL.get(np.dtype(dtype), _STEADY_TOL_DEFAULT)
+    ss = jax.vmap(lambda a, u, f: steady_state(params, a, u, active=f, options=options,
+                                               rtol=rtol, atol=atol, throw=False))(
+        throttle_t[0], fuel0, faults.active(t0))
+    y0 = ss.state
+    if start == "empty_film":
+        y0 = eqx.tree_at(lambda s: s.m_ff, y0, jnp.zeros_like(y0.m_ff))
+
+    term = dfx.ODETerm(_stacked_vector_field)
     solver = FusedRK4()
     sub = jnp.arange(n_sub + 1, dtype=jnp.result_type(t0, float))
-    n_scen = throttle.shape[0]
 
     def measured(y_true, active, k):
         if keys is None:
@@ -154,10 +239,11 @@ def _rollout(params, controller, throttle, offset, dt, t0, faults, start, option
     def body(carry, xs):
         y, u_prev, pid, ok = carry
         t, k, a, off = xs
-        active = faults.active(t).T  # (6, B): fault kind first, as the sub-models index it
-        y_true = true_outputs(params, y, u_prev, active, options)  # (4, B)
+        state = _unstack(y)
+        active = faults.active(t).T  # (6, b): fault kind first, as the sub-models index it
+        y_true = true_outputs(params, state, u_prev, active, options)  # (4, b)
         y_meas = measured(y_true, active, k)
-        afr_inst = flows(params, y, u_prev, active).afr
+        afr_inst = flows(params, state, u_prev, active).afr
         base = controller.table(a) + off
         fuel, pid_next, terms = pid_update(controller.gains, pid, y_meas[3], base, dt)
         if not controller.feedback:
@@ -171,40 +257,29 @@ def _rollout(params, controller, throttle, offset, dt, t0, faults, start, option
             return solver.step(term, ts[i], ts[i + 1], y, args, None, False)[0]
 
         y_next = jax.lax.fori_loop(0, n_sub, substep, y, unroll=unroll)
-        ok_next = ok & all_finite_batch(y_next)
-        label = jax.vmap(fault_label, in_axes=1)(active)
-        rec = dict(fuel=fuel, y_meas=y_meas, y_true=y_true, afr=afr_inst, label=label)
+        ok = ok & jnp.all(jnp.isfinite(y_next), axis=0)
+        rec = dict(fuel=fuel, y_meas=y_meas, y_true=y_true, afr=afr_inst,
+                   label=jax.vmap(fault_label, in_axes=1)(active))
         if record == "full":
-            rec.update(active=active, state=y, terms=terms)
-        return (y_next, inputs, pid_next, ok_next), rec
+            rec.update(active=active, state=state, terms=terms)
+        return (y_next, inputs, pid_next, ok), rec
 
     # PID memory per scenario; `started` is shared (every scenario starts at sample 0).
     pid0 = pid_init(dtype)
-    pid0 = pid0._replace(integral=jnp.broadcast_to(pid0.integral, (n_scen,)),
-                         e_prev=jnp.broadcast_to(pid0.e_prev, (n_scen,)))
-    carry0 = (y0, Inputs(throttle_t[0], fuel0), pid0, ok0)
+    pid0 = pid0._replace(integral=jnp.zeros((b,), dtype), e_prev=jnp.zeros((b,), dtype))
+    carry0 = (_stack(y0), Inputs(throttle_t[0], fuel0), pid0, ss.success)
     (_, _, _, ok), rec = jax.lax.scan(body, carry0, (times, jnp.arange(n), throttle_t,
                                                      offset_t))
-    # Back to batch-major (B, N, ...), the layout of vmap(simulate_closed_loop).
-    bm = lambda x: jnp.moveaxis(x, -1, 0)  # (N, ..., B) -> (B, N, ...)
-    y_meas = jnp.moveaxis(rec["y_meas"], (0, 1, 2), (1, 2, 0))
-    y_true = jnp.moveaxis(rec["y_true"], (0, 1, 2), (1, 2, 0))
-    fuel = bm(rec["fuel"])
+    # Back to batch-major (b, N, ...), the layout of vmap(simulate_closed_loop).
+    bm = lambda x: jnp.moveaxis(x, -1, 0)  # (N, ..., b) -> (b, N, ...)
+    vec = lambda x: jnp.moveaxis(x, (0, 1, 2), (1, 2, 0))  # (N, k, b) -> (b, N, k)
+    y_meas, y_true, fuel = vec(rec["y_meas"]), vec(rec["y_true"]), bm(rec["fuel"])
     ok = ok & jax.vmap(all_finite)((y_meas, y_true, fuel))
-    time_s = jnp.broadcast_to(times, throttle.shape)
     active = state = terms = None
     if record == "full":
-        active = jnp.moveaxis(rec["active"], (0, 1, 2), (1, 2, 0))
+        active = vec(rec["active"])
         state = jax.tree.map(bm, rec["state"])
         terms = jax.tree.map(bm, rec["terms"])
-    return Trajectory(time_s, throttle, fuel, y_meas, y_true, bm(rec["afr"]), active,
+    # time_s and throttle_deg are filled in by the caller (they are the inputs).
+    return Trajectory(None, None, fuel, y_meas, y_true, bm(rec["afr"]), active,
                       bm(rec["label"]), state, terms, ok)
-
-
-def all_finite_batch(y: EngineState):
-    """(B,) bool: every state component of each scenario is finite."""
-    leaves = jax.tree.leaves(y)
-    out = jnp.isfinite(leaves[0])
-    for leaf in leaves[1:]:
-        out = out & jnp.isfinite(leaf)
-    return out

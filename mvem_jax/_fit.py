@@ -443,6 +443,11 @@ class FitProblem(eqx.Module):
         return _with_values(self.base, self.slots, self.start * jnp.exp(theta))
 
     def __call__(self, u, args=None):
+        """The residual vector at u, with a dense-Jacobian JVP (see `_dense_jvp`)."""
+        return _dense_jvp(self, u)
+
+    def residuals(self, u):
+        """The residual vector at u, differentiated by plain autodiff."""
         return self.residuals_theta(self.theta(u), u[self.n_params:])
 
     def residuals_theta(self, theta, s):
@@ -609,19 +614,44 @@ def _first_pass(problem: FitProblem):
 # --------------------------------------------------------------------------- solve
 
 
+def _jacobian_of(f, v, method: str):
+    if method == "accurate":  # diffeqsolve's checkpointed adjoint: reverse mode only
+        return f(v), jax.jacrev(f)(v)
+    jac, r = jax.jacfwd(lambda w: (f(w), f(w)), has_aux=True)(v)
+    return r, jac
+
+
+@eqx.filter_custom_jvp
+def _dense_jvp(problem: FitProblem, u):
+    return problem.residuals(u)
+
+
+@_dense_jvp.def_jvp
+def _dense_jvp_rule(primals, tangents):
+    # The JVP as J·du with J materialised by one vectorised forward-mode pass (K + 7·windows
+    # columns). Optimistix's Gauss–Newton/LM linearise the residual and then transpose the
+    # linearisation for J^T r: with a plain JVP that transposes the whole rollout (a
+    # reverse-mode compile as large as a gradient's); with a matrix it is a matmul. Roughly
+    # halves the solver's compile time. Only u is differentiated (the data are constants).
+    problem, u = primals
+    t_problem, t_u = tangents
+    if any(t is not None for t in jax.tree.leaves(t_problem)):
+        raise NotImplementedError("FitProblem: derivatives with respect to the data")
+    r, jac = _jacobian_of(problem.residuals, u, problem.integrator.method)
+    return r, jac @ t_u
+
+
 @eqx.filter_jit
 def residual_jacobian(problem: FitProblem, theta, s):
     """Residuals and their Jacobian with respect to (θ, s) at one point (the Gauss–Newton
     matrix of the report). Forward mode on the fast path, reverse on the accurate one."""
     f = lambda v: problem.residuals_theta(v[: problem.n_params], v[problem.n_params:])
-    v = jnp.concatenate([theta, s])
-    jac = jax.jacrev(f) if problem.integrator.method == "accurate" else jax.jacfwd(f)
-    return f(v), jac(v)
+    return _jacobian_of(f, jnp.concatenate([theta, s]), problem.integrator.method)
 
 
 @eqx.filter_jit
 def _residuals(problem: FitProblem, u):
-    return problem(u)
+    return problem.residuals(u)
 
 
 def _solver(optimizer, rtol, atol):

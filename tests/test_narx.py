@@ -284,6 +284,8 @@ def test_bad_inputs(model, data):
         predict_independent(model, u[:, :1], y)
     with pytest.raises(ValueError, match="needs 2 output column"):
         predict_dependent(model, u, np.concatenate([y, y], 1))
+    with pytest.raises(ValueError, match="more than the largest lag"):
+        predict_independent(model, u[:2], y[:2])
     with pytest.raises(ValueError, match="`y_init` has 1 rows"):
         predict_independent(model, u, y[:1])
     with pytest.raises(ValueError, match="same number of samples"):

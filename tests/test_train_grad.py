@@ -161,7 +161,7 @@ def test_from_scratch_with_frozen_centres(data):
 
 def test_memory_bounded_on_2070_steps(data):
     (u, y), _ = data
-    model = init_narx(u, y, hidden=60, centres="random", key=jax.random.key(0))
+    model = init_narx(u, y, hidden=30, centres="random", key=jax.random.key(0))
     temp = {}
     for ck in (False, True):
         u_s, y_s, cfg = _setup(model, u, y, "full", 100, None, 0.0, ck)
@@ -171,7 +171,7 @@ def test_memory_bounded_on_2070_steps(data):
             pytest.skip("no memory analysis on this backend")
         temp[ck] = stats.temp_size_in_bytes
     print(
-        f"gradient of a 2070-step free run, 60 units: temporary memory "
+        f"gradient of a 2070-step free run, 30 units: temporary memory "
         f"{temp[False] / 1e6:.1f} MB without checkpointing, {temp[True] / 1e6:.2f} MB with"
     )
     assert temp[True] < 0.1 * temp[False]
