@@ -105,25 +105,26 @@ def _check_out_dir(out_dir) -> Path:
     return out
 
 
-def main(*, quick: bool = False, seed: int = 0, out_dir="results", config: Config | None = None,
-         verbose: bool = True) -> dict:
-    """Run the pipeline; write figures, `report.md` and `metrics.json` into `out_dir`.
+class Trained:
+    """What `train` builds (attributes as named in the pipeline)."""
 
-    **Returns:** the metrics dict (also written to `out_dir/metrics.json`)."""
+    def __init__(self, **kw):
+        self.__dict__.update(kw)
+
+
+def train(cfg: Config, seed: int = 0, stages: Stages | None = None, n_test: int = 0) -> Trained:
+    """Stages 1-5 of the pipeline: the table, the data (plus `n_test` Table 4 sequences in
+    the same compiled batch), the independent model, the bands and the classifier.
+
+    **Returns:** a `Trained` with `.detector` (an `fdi.Detector`) and everything behind it.
+    """
     import jax
-
-    jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
     import fdi
     import mvem_jax as mj
 
-    from . import _report
-
-    out = _check_out_dir(out_dir)
-    cfg = config or (Config.quick() if quick else Config())
-    t_start = time.perf_counter()
-    st = Stages(STAGES, verbose)
+    st = stages or Stages(STAGES, verbose=False)
     P = mj.EngineParams()
     base = 1000 * int(seed)
 
@@ -143,7 +144,6 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results", config: Confi
         for i, n in enumerate(names):
             plan.append((f"{role}:{n or 'no_fault'}", base + off + i,
                          fdi.single_fault(n, cfg.classifier_onset, cfg.dt), 0.0, cfg.noise))
-    n_test = 1 + cfg.extra_seeds
     for j in range(n_test):
         plan.append((f"test:{j}", base + 100 + j, fdi.table4_faults(cfg.dt), 0.0, cfg.noise))
     batch = fdi.make_batch([p[1] for p in plan], [p[2] for p in plan], [p[3] for p in plan],
@@ -161,8 +161,7 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results", config: Confi
     # start-up figures of the closed loop (staircase, steady and empty-film starts)
     stair = mj.staircase()
     y0 = mj.steady_state(P, stair[0], table(stair[0])).state
-    y0s = jax.tree.map(lambda a, b: jnp.stack([a, b]), y0,
-                       eqx_tree_at_mff_zero(y0))
+    y0s = jax.tree.map(lambda a, b: jnp.stack([a, b]), y0, eqx_tree_at_mff_zero(y0))
     cl = jax.vmap(lambda y: mj.simulate_closed_loop(P, ctrl, stair, y0=y))(y0s)
     st.done(f"{len(plan)} scenarios x {cfg.n_samples} samples")
 
@@ -222,10 +221,41 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results", config: Confi
                                               n_init=cfg.kmeans_restarts)
     st.done(f"hidden {hidden_c} (validation accuracy "
             + ", ".join(f"{h}: {a:.3f}" for h, a in scores.items()) + ")")
+    detector = fdi.Detector(model, thresholds, clf, cfg.filter_mu, cfg.isolation_threshold,
+                            cfg.n_consecutive)
+    return Trained(params=P, table=table, controller=ctrl, plan=plan, role=role, trajs=trajs,
+                   U=U, Y=Y, labels=labels, cl=cl, model=model, model_info=model_info,
+                   thresholds=thresholds, classifier=clf, hidden_c=hidden_c, scores=scores,
+                   detector=detector)
+
+
+def main(*, quick: bool = False, seed: int = 0, out_dir="results", config: Config | None = None,
+         verbose: bool = True) -> dict:
+    """Run the pipeline; write figures, `report.md` and `metrics.json` into `out_dir`.
+
+    **Returns:** the metrics dict (also written to `out_dir/metrics.json`)."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    import fdi
+    import mvem_jax as mj
+
+    from . import _report
+
+    out = _check_out_dir(out_dir)
+    cfg = config or (Config.quick() if quick else Config())
+    t_start = time.perf_counter()
+    st = Stages(STAGES, verbose)
+    n_test = 1 + cfg.extra_seeds
+    tr = train(cfg, seed, st, n_test)
+    plan, role, trajs, U, Y, labels = tr.plan, tr.role, tr.trajs, tr.U, tr.Y, tr.labels
+    model, thresholds, table, cl = tr.model, tr.thresholds, tr.table, tr.cl
+    model_info, hidden_c, scores = tr.model_info, tr.hidden_c, tr.scores
 
     st.start(STAGES[5])
-    det = fdi.Detector(model, thresholds, clf, cfg.filter_mu, cfg.isolation_threshold,
-                       cfg.n_consecutive)
+    det = tr.detector
     test_idx = [role[f"test:{j}"] for j in range(n_test)]
     diag = jax.jit(jax.vmap(lambda u, y: fdi.diagnose(det, u, y)))(U[jnp.array(test_idx)],
                                                                   Y[jnp.array(test_idx)])

@@ -76,7 +76,7 @@ class NARXModel(eqx.Module):
 
 
 # Jitted so that eager (un-jitted) calls reuse one compiled executable per shape instead
-# of re-tracing the scan every call; inside a user's jit/vmap/grad this is a no-op.
+# of re-tracing the scan every call; nested inside a user's jit it is simply inlined.
 @eqx.filter_jit
 def _one_step_scaled(net: RBFNetwork, spec: RegressorSpec, u_s: Array, y_s: Array) -> Array:
     """Scaled one-step predictions for k = max_lag..N−1, shape (N − max_lag, n_y)."""
@@ -205,7 +205,7 @@ def predict_independent(
 # ---------------------------------------------------------------------------------------
 
 
-def _prepare(u, y, hidden, spec):
+def _prepare(u, y, hidden, spec, linear=False):
     spec = as_spec(spec)
     u = _as_2d("u", u)
     y = _as_2d("y", y)
@@ -216,10 +216,13 @@ def _prepare(u, y, hidden, spec):
     if not isinstance(hidden, (int, np.integer)) or hidden < 2:
         raise ValueError(f"`hidden` (number of RBF units) must be an integer >= 2; got {hidden!r}.")
     n_rows = u.shape[0] - spec.max_lag
-    if n_rows < hidden + 1:
+    # RLS needs at least as many regressor rows as unknowns per output: W, b (and A).
+    n_unknown = hidden + 1 + (spec.n_regressors(u.shape[1], y.shape[1]) if linear else 0)
+    if n_rows < n_unknown:
+        what = "hidden + regressors + 1" if linear else "hidden + 1"
         raise ValueError(
             f"`u`/`y` have {u.shape[0]} samples, which leaves {n_rows} regressors after "
-            f"the largest lag ({spec.max_lag}); need at least hidden + 1 = {hidden + 1}."
+            f"the largest lag ({spec.max_lag}); need at least {what} = {n_unknown}."
         )
     dtype = jnp.result_type(u.dtype, y.dtype)
     u = _check_finite("u", u).astype(dtype)
@@ -255,6 +258,7 @@ def init_narx(
     width_scale: float = 1.0,
     weight_scale: float = 0.1,
     n_init: int = 10,
+    linear: bool = False,
 ) -> NARXModel:
     """A [`NARXModel`][] with scalers, centres and widths from the data and small random
     weights: the "from scratch" start for gradient training.
@@ -268,10 +272,11 @@ def init_narx(
       regressor box [0, 1]^p).
     - `weight_scale`: standard deviation of the initial weights; the bias starts at 0.5
       (the middle of the scaled output range).
+    - `linear`: add a linear tail y = W φ + A x + b (see [`RBFNetwork`][]); A starts at 0.
 
     **Returns:** the model.
     """
-    spec, u_scaler, y_scaler, x, _ = _prepare(u, y, hidden, spec)
+    spec, u_scaler, y_scaler, x, _ = _prepare(u, y, hidden, spec, linear)
     k_c, k_w = jax.random.split(key)
     c, widths = _centres_widths(x, hidden, k_c, centres, p, shared_width, n_init, width_scale)
     n_y = y_scaler.lo.shape[0]
@@ -280,6 +285,7 @@ def init_narx(
         widths,
         weight_scale * jax.random.normal(k_w, (n_y, hidden), x.dtype),
         jnp.full((n_y,), 0.5, x.dtype),
+        jnp.zeros((n_y, x.shape[1]), x.dtype) if linear else None,
     )
     return NARXModel(net, u_scaler, y_scaler, spec)
 
@@ -299,6 +305,7 @@ def fit_narx_rls(
     width_scale: float = 1.0,
     n_init: int = 10,
     sqrt: bool | None = None,
+    linear: bool = False,
 ) -> NARXModel:
     """Train a NARX RBF model as the paper does (section 4.3).
 
@@ -318,13 +325,18 @@ def fit_narx_rls(
       `width_scale`: a factor on the rule's widths (1 = the rule as published; wider
       units often free-run better, see the tests).
     - `n_init`: K-means restarts.
+    - `linear`: add a linear tail, y = W φ + A x + b (not in the paper; see
+      [`RBFNetwork`][]); RLS then fits W, A and b together on [φ; x; 1].
 
     **Returns:** the trained [`NARXModel`][].
     """
-    spec, u_scaler, y_scaler, x, targets = _prepare(u, y, hidden, spec)
+    spec, u_scaler, y_scaler, x, targets = _prepare(u, y, hidden, spec, linear)
     c, widths = _centres_widths(x, hidden, key, "kmeans", p, shared_width, n_init, width_scale)
-    net = rbf_from_centres(c, widths, targets.shape[1])
+    net = rbf_from_centres(c, widths, targets.shape[1], linear=linear)
     phi = jax.vmap(lambda r: net.features(r, with_bias=True))(x)
     state = fit_rls(phi, targets, mu=mu, p0=p0, w0=w0, sqrt=sqrt)
-    net = eqx.tree_at(lambda n: (n.weights, n.bias), net, (state.w[:hidden].T, state.w[hidden]))
+    w = state.w  # rows: [W; A; b] in the order of `features(x, with_bias=True)`
+    net = eqx.tree_at(lambda n: (n.weights, n.bias), net, (w[:hidden].T, w[-1]))
+    if linear:
+        net = eqx.tree_at(lambda n: n.linear, net, w[hidden:-1].T)
     return NARXModel(net, u_scaler, y_scaler, spec)

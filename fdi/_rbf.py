@@ -25,17 +25,27 @@ def _check_widths_concrete(widths: Array, n_hidden: int) -> None:
             )
 
 
+def _optional_array(x):
+    return None if x is None else jnp.asarray(x)
+
+
 class RBFNetwork(eqx.Module):
     """Gaussian radial basis function network, one sample in, one sample out.
 
-    φ_i(x) = exp(−‖x − c_i‖² / σ_i²),   y = W φ + b   (paper eqs. 13 and 12).
+    φ_i(x) = exp(−‖x − c_i‖² / σ_i²),   y = W φ + b   (paper eqs. 13 and 12),
+
+    or, with the optional *linear tail* A (not in the paper), y = W φ + A x + b. The tail
+    is still linear in the trainable output parameters, so RLS fits W, A and b together
+    from the regressor [φ; x; 1] (see `features`). It carries the near-linear part of a
+    dynamic map (e.g. speed(k) ≈ speed(k−1) + …) that a few Gaussian bumps fit poorly,
+    and keeps a free run from decaying to the bias away from the centres.
 
     The paper's eq. 13 prints exp(+‖x − c‖²/σ²); that grows without bound away from the
     centres, so the decaying (usual Gaussian) form is used here.
 
     Acts on one sample `x` of shape (d,); `jax.vmap` it for a batch. All four fields are
-    arrays, so new values (trained weights, other widths) do not recompile, and `grad`
-    with respect to any of them works.
+    arrays (the optional `linear` is an array or `None`), so new values (trained
+    weights, other widths) do not recompile, and `grad` with respect to any of them works.
     """
 
     centres: Float[Array, "H d"] = eqx.field(converter=jnp.asarray)
@@ -47,6 +57,9 @@ class RBFNetwork(eqx.Module):
     """Output weights W (eq. 12)."""
     bias: Float[Array, " m"] = eqx.field(converter=jnp.asarray)
     """Output bias b (eq. 12)."""
+    linear: Float[Array, "m d"] | None = eqx.field(default=None, converter=_optional_array)
+    """Optional linear tail A (output units per input unit); `None` (the default, the
+    paper's network) for none."""
 
     def __check_init__(self):
         if self.centres.ndim != 2:
@@ -61,6 +74,11 @@ class RBFNetwork(eqx.Module):
             raise ValueError(
                 f"`bias` must have shape ({self.weights.shape[0]},); got {self.bias.shape}."
             )
+        if self.linear is not None and self.linear.shape != (self.n_outputs, self.n_inputs):
+            raise ValueError(
+                f"`linear` must be None or of shape ({self.n_outputs}, {self.n_inputs}); "
+                f"got {self.linear.shape}."
+            )
 
     @property
     def n_hidden(self) -> int:
@@ -73,6 +91,11 @@ class RBFNetwork(eqx.Module):
     @property
     def n_outputs(self) -> int:
         return self.weights.shape[0]
+
+    @property
+    def n_features(self) -> int:
+        """Length of `features(x)`: H, plus d with a linear tail."""
+        return self.n_hidden + (0 if self.linear is None else self.n_inputs)
 
     def checked(self) -> RBFNetwork:
         """This network with its widths checked > 0: at once for concrete widths, or by an
@@ -92,32 +115,38 @@ class RBFNetwork(eqx.Module):
         d2 = jnp.sum((x[None, :] - self.centres) ** 2, axis=-1)
         return jnp.exp(-d2 / self.widths**2)
 
-    def features(self, x: Float[ArrayLike, " d"], *, with_bias: bool = False) -> Float[Array, " H"]:
-        """The hidden-layer activations φ(x).
+    def features(self, x: Float[ArrayLike, " d"], *, with_bias: bool = False) -> Float[Array, " F"]:
+        """The regressor the output is linear in: φ(x), or [φ(x); x] with a linear tail.
 
         **Arguments:**
 
         - `x`: one input sample, shape (d,).
-        - `with_bias`: append a trailing 1, giving the (H + 1,) regressor [φ; 1] that RLS
-          uses to fit W and b together.
+        - `with_bias`: append a trailing 1, giving the regressor [φ; 1] (or [φ; x; 1])
+          that RLS uses to fit W (, A) and b together: the output is
+          [W, A, b] · features(x, with_bias=True).
 
-        **Returns:** φ, shape (H,) (or (H + 1,) with `with_bias`).
+        **Returns:** shape (H,), (H + d,) with a linear tail, one more with `with_bias`.
         """
         x = jnp.asarray(x)
         if x.shape != (self.n_inputs,):
             raise ValueError(f"`x` must have shape ({self.n_inputs},); got {x.shape}.")
         phi = self.checked()._features(x)
+        if self.linear is not None:
+            phi = jnp.concatenate([phi, x.astype(phi.dtype)])
         if with_bias:
             phi = jnp.concatenate([phi, jnp.ones((1,), phi.dtype)])
         return phi
 
     def _apply(self, x: Float[Array, " d"]) -> Float[Array, " m"]:
-        return self.weights @ self._features(x) + self.bias
+        y = self.weights @ self._features(x) + self.bias
+        if self.linear is not None:  # static: a structure choice, not a traced value
+            y = y + self.linear @ x
+        return y
 
     def __call__(self, x: Float[ArrayLike, " d"]) -> Float[Array, " m"]:
         """**Arguments:** `x`, one input sample, shape (d,).
 
-        **Returns:** y = W φ(x) + b, shape (m,).
+        **Returns:** y = W φ(x) + b (+ A x with a linear tail), shape (m,).
         """
         x = jnp.asarray(x)
         if x.shape != (self.n_inputs,):
@@ -131,6 +160,7 @@ def rbf_from_centres(
     n_outputs: int,
     *,
     dtype=None,
+    linear: bool = False,
 ) -> RBFNetwork:
     """An [`RBFNetwork`][] with the given centres and widths and zero weights and bias.
 
@@ -140,6 +170,7 @@ def rbf_from_centres(
     - `widths`: scalar or (H,), > 0.
     - `n_outputs`: m ≥ 1.
     - `dtype`: of the weights (default: that of `centres`).
+    - `linear`: add a linear tail A, shape (m, d), of zeros.
 
     **Returns:** the network.
     """
@@ -152,4 +183,5 @@ def rbf_from_centres(
         jnp.asarray(widths, dtype),
         jnp.zeros((n_outputs, centres.shape[0]), dtype),
         jnp.zeros((n_outputs,), dtype),
+        jnp.zeros((n_outputs, centres.shape[1]), dtype) if linear else None,
     )

@@ -12,11 +12,13 @@ Two covariance updates, picked by the state type:
   Matches batch least squares to ~1e-9 in float64. In float32 with P(0) = 1e8·I it is
   unreliable: the first update subtracts two numbers of order 1e8 to leave one of order 1,
   so P loses definiteness (performance note 6 measured garbage fits at 15, 50 and 250
-  units; the tests show it too).
+  units; the tests show it too), and with μ < 1 and many units it fails at any P(0).
 - [`SqrtRLSState`][] (w, S) with P = S Sᵀ: Potter's square-root update, same cost class
   (O(n²) per sample). S spans only the square root of P's dynamic range (1e4 instead of
   1e8), and P = S Sᵀ is positive semi-definite by construction, so float32 stays close to
-  float64 (measured in the tests). This is the default for every dtype but float64.
+  float64 (measured in the tests). This is the default for every dtype but float64, and
+  [`rls_init`][] refuses the symmetric form outside float64 rather than let it diverge
+  silently.
 """
 
 from __future__ import annotations
@@ -88,7 +90,7 @@ def rls_init(
     - `mu`: forgetting factor in (0, 1] stored as the default for [`rls_update`][].
     - `dtype`: floating dtype of the state (default: JAX's default float).
     - `sqrt`: use Potter's square-root form. Default (None): square root unless `dtype`
-      is float64.
+      is float64. `sqrt=False` with any other dtype is a ValueError (it diverges).
 
     **Returns:** an [`RLSState`][] or [`SqrtRLSState`][].
     """
@@ -102,6 +104,14 @@ def rls_init(
     dtype = jnp.result_type(float) if dtype is None else jnp.dtype(dtype)
     if sqrt is None:
         sqrt = dtype != jnp.float64
+    elif not sqrt and dtype != jnp.float64:
+        raise ValueError(
+            f"`sqrt=False` (the symmetric covariance update) needs float64; with dtype "
+            f"{dtype} it loses positive definiteness and fits garbage (measured: P(0) = "
+            f"1e8·I at 15-250 units, and 250 units with mu = 0.98 at any P(0)). Use "
+            f"`sqrt=True` (the default outside float64) or enable float64 with "
+            f'jax.config.update("jax_enable_x64", True).'
+        )
     w = jnp.broadcast_to(jnp.asarray(w0, dtype), (n_features, n_outputs))
     eye = jnp.eye(n_features, dtype=dtype)
     mu = jnp.asarray(mu, dtype)

@@ -61,6 +61,7 @@ def _rbf_structure(net: RBFNetwork) -> dict:
         "n_regressors": net.n_inputs,
         "n_outputs": net.n_outputs,
         "widths_shape": list(net.widths.shape),
+        "linear": net.linear is not None,
     }
 
 
@@ -71,6 +72,8 @@ def _rbf_like(s: dict, dtype) -> RBFNetwork:
         jnp.ones(tuple(s["widths_shape"]), dtype),
         jnp.zeros((m, h), dtype),
         jnp.zeros((m,), dtype),
+        # Side-cars written before the linear tail existed have no "linear" key: no tail.
+        jnp.zeros((m, d), dtype) if s.get("linear", False) else None,
     )
 
 

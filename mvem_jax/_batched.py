@@ -143,7 +143,8 @@ def simulate_closed_loop_batch(
     padded = n_dev * block * math.ceil(per_dev / block)
     return _rollout(params, controller, jnp.asarray(throttle_deg, dtype),
                     jnp.asarray(fuel_offset_kg_s, dtype), dt, jnp.asarray(t0, dtype), faults,
-                    start, options, integrator.substeps(dt), noise, key, record, block,
+                    start, options, integrator.substeps(dt), jnp.asarray(noise, dtype), key,
+                    record, block,
                     padded, unroll, mesh)
 
 
@@ -181,19 +182,20 @@ def _rollout(params, controller, throttle, offset, dt, t0, faults, start, option
              noise, keys, record, block, padded, unroll, mesh):
     batch, n = throttle.shape
     pad = lambda x: _pad_rows(x, padded)
-    scen = (pad(throttle), pad(offset), jax.tree.map(pad, faults),
-            None if keys is None else pad(keys))
+    throttle_p, offset_p, faults_p = pad(throttle), pad(offset), jax.tree.map(pad, faults)
+    init = _initial_state(params, controller, throttle_p[:, 0], offset_p[:, 0], faults_p, t0,
+                          start, options)
+    scen = (throttle_p, offset_p, faults_p, None if keys is None else pad(keys), *init)
     shared = (params, controller, t0, noise)
 
     def per_device(shared, scen):
         params, controller, t0, noise = shared
-        throttle, offset, faults, keys = scen
-        n_blocks = throttle.shape[0] // block
+        n_blocks = scen[0].shape[0] // block
         to_blocks = lambda x: x.reshape((n_blocks, block) + x.shape[1:])
         out = jax.lax.map(
-            lambda s: _rollout_block(params, controller, *s, dt, t0, start, options, n_sub,
-                                     noise, record, unroll),
-            jax.tree.map(to_blocks, (throttle, offset, faults, keys)))
+            lambda s: _rollout_block(params, controller, *s, dt, t0, options, n_sub, noise,
+                                     record, unroll),
+            jax.tree.map(to_blocks, scen))
         return jax.tree.map(lambda x: x.reshape((n_blocks * block,) + x.shape[2:]), out)
 
     if mesh is None:
@@ -209,26 +211,32 @@ def _rollout(params, controller, throttle, offset, dt, t0, faults, start, option
                        is_leaf=lambda x: x is None)
 
 
-def _rollout_block(params, controller, throttle, offset, faults, keys, dt, t0, start,
-                   options, n_sub, noise, record, unroll) -> Trajectory:
+def _initial_state(params, controller, throttle0, offset0, faults, t0, start, options):
+    """Per scenario: the first fuel command, the initial state (B, 7) and its success.
+
+    Computed before `shard_map`: lineax's structure check inside the Newton solve does
+    not accept the per-device shapes there."""
+    fuel0 = jnp.maximum(controller.table(throttle0) + offset0, 0.0)
+    rtol, atol = _STEADY_TOL.get(np.dtype(throttle0.dtype), _STEADY_TOL_DEFAULT)
+    ss = jax.vmap(lambda a, u, f: steady_state(params, a, u, active=f, options=options,
+                                               rtol=rtol, atol=atol, throw=False))(
+        throttle0, fuel0, faults.active(t0))
+    y0 = ss.state
+    if start == "empty_film":
+        y0 = eqx.tree_at(lambda s: s.m_ff, y0, jnp.zeros_like(y0.m_ff))
+    return fuel0, _stack(y0).T, ss.success
+
+
+def _rollout_block(params, controller, throttle, offset, faults, keys, fuel0, y0, ok0, dt,
+                   t0, options, n_sub, noise, record, unroll) -> Trajectory:
     """The closed loop of one block of b scenarios, state (7, b), time-major inside."""
     b, n = throttle.shape
     dtype = throttle.dtype
     times = t0 + dt * jnp.arange(n, dtype=dtype)
     throttle_t, offset_t = throttle.T, offset.T  # one (b,) row per sample for the scan
-    fuel0 = jnp.maximum(controller.table(throttle_t[0]) + offset_t[0], 0.0)
-
-    rtol, atol = _STEADY_TOL.get(np.dtype(dtype), _STEADY_TOL_DEFAULT)
-    ss = jax.vmap(lambda a, u, f: steady_state(params, a, u, active=f, options=options,
-                                               rtol=rtol, atol=atol, throw=False))(
-        throttle_t[0], fuel0, faults.active(t0))
-    y0 = ss.state
-    if start == "empty_film":
-        y0 = eqx.tree_at(lambda s: s.m_ff, y0, jnp.zeros_like(y0.m_ff))
-
     term = dfx.ODETerm(_stacked_vector_field)
     solver = FusedRK4()
-    sub = jnp.arange(n_sub + 1, dtype=jnp.result_type(t0, float))
+    h = dt / n_sub
 
     def measured(y_true, active, k):
         if keys is None:
@@ -250,11 +258,14 @@ def _rollout_block(params, controller, throttle, offset, faults, keys, dt, t0, s
             fuel, pid_next = jnp.maximum(base, 0.0), pid
         inputs = Inputs(a, fuel)
         args = (params, inputs, active, options)
-        # The fast path's grid: n_sub equal steps, the last one ending exactly at t + dt.
-        ts = (t + (dt / n_sub) * sub).at[-1].set(t + dt)
 
         def substep(i, y):
-            return solver.step(term, ts[i], ts[i + 1], y, args, None, False)[0]
+            # n_sub equal steps of h = dt/n_sub, a compile-time constant, on a local clock:
+            # the MVEM is autonomous once inputs and faults are held (`vector_field`
+            # ignores t). The per-scenario path steps on t_k + i·h instead; in float32
+            # that grid's rounding (ulp(200 s) ≈ 1.5e-5 s against h ≈ 3.3e-3 s) jitters
+            # its steps, and a traced h here ran at half the speed.
+            return solver.step(term, 0.0, h, y, args, None, False)[0]
 
         y_next = jax.lax.fori_loop(0, n_sub, substep, y, unroll=unroll)
         ok = ok & jnp.all(jnp.isfinite(y_next), axis=0)
@@ -267,7 +278,7 @@ def _rollout_block(params, controller, throttle, offset, faults, keys, dt, t0, s
     # PID memory per scenario; `started` is shared (every scenario starts at sample 0).
     pid0 = pid_init(dtype)
     pid0 = pid0._replace(integral=jnp.zeros((b,), dtype), e_prev=jnp.zeros((b,), dtype))
-    carry0 = (_stack(y0), Inputs(throttle_t[0], fuel0), pid0, ss.success)
+    carry0 = (y0.T, Inputs(throttle_t[0], fuel0), pid0, ok0)
     (_, _, _, ok), rec = jax.lax.scan(body, carry0, (times, jnp.arange(n), throttle_t,
                                                      offset_t))
     # Back to batch-major (b, N, ...), the layout of vmap(simulate_closed_loop).

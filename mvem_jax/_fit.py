@@ -60,6 +60,7 @@ from ._integrate import FusedRK4, Integrator, integrate_sample
 from ._measurement import OUTPUT_NAMES, true_outputs
 from ._params import PARAM_NAMES, EngineParams, replace_params
 from ._state import EngineState, Inputs, ModelOptions
+from ._simulate import simulate
 from ._steady import steady_state
 from ._vector_field import vector_field
 
@@ -574,14 +575,24 @@ def make_fit_problem(
 
 def _window_guess(problem: FitProblem, d, y_meas) -> tuple[np.ndarray, np.ndarray]:
     """Window-start states: a first pass at the start parameters from the steady state,
-    with the measured components replaced by the data at each window start."""
-    outs_states = _first_pass(problem)
-    states = np.asarray(outs_states)  # (L, 7)
+    with the measured components replaced by the data at each window start.
+
+    The first pass is `simulate` itself (no derivatives needed; with the data's shapes it
+    is usually compiled already, having made the data)."""
+    params = _start_params(problem)
+    n = problem.n_samples
+    traj = simulate(params, problem.throttle[:n], problem.fuel[:n], dt=problem.dt,
+                    t0=problem.t0, integrator=problem.integrator, options=problem.options)
+    states = np.asarray(_stack_state(traj.state))  # (n, 7)
+    if not bool(traj.ok) or not np.all(np.isfinite(states)):
+        raise ValueError("start: the engine with the start parameters cannot be simulated "
+                         "over these inputs (no steady state or a solver failure); choose "
+                         "other start values")
     idx = np.arange(problem.n_windows) * problem.window
     guess = states[idx].copy()
     w = np.asarray(problem.weights)
     meas = y_meas[idx]
-    col = {n: i for i, n in enumerate(STATE_NAMES)}
+    col = {name: i for i, name in enumerate(STATE_NAMES)}
     if w[0] > 0:
         guess[:, col["n"]] = meas[:, 0] / 1000.0
     if w[1] > 0:
@@ -589,9 +600,8 @@ def _window_guess(problem: FitProblem, d, y_meas) -> tuple[np.ndarray, np.ndarra
     if w[2] > 0:
         guess[:, col["T_i"]] = meas[:, 2]
     if w[3] > 0 and problem.options.afr_output == "ego":
-        L_th = float(_start_params(problem).L_th)
-        guess[:, col["lam_s"]] = meas[:, 3] / L_th
-    scale = np.mean(np.abs(states[: problem.n_samples]), axis=0)
+        guess[:, col["lam_s"]] = meas[:, 3] / float(params.L_th)
+    scale = np.mean(np.abs(states), axis=0)
     scale = np.where(scale > 0, scale, 1.0)
     return guess, scale
 
@@ -600,24 +610,17 @@ def _start_params(problem: FitProblem) -> EngineParams:
     return problem.params_of_theta(jnp.zeros(problem.n_params, problem.start.dtype))
 
 
-@eqx.filter_jit
-def _first_pass(problem: FitProblem):
-    params = _start_params(problem)
-    ss = steady_state(params, problem.throttle[0], problem.fuel[0], options=problem.options,
-                      throw=False)
-    _, states, _ = rollout(params, ss.state, problem.throttle, problem.fuel,
-                           Inputs(problem.throttle[0], problem.fuel[0]), problem.t0,
-                           problem.dt, problem.integrator, problem.options)
-    return _stack_state(states)
-
-
 # --------------------------------------------------------------------------- solve
 
 
 def _jacobian_of(f, v, method: str):
     if method == "accurate":  # diffeqsolve's checkpointed adjoint: reverse mode only
         return f(v), jax.jacrev(f)(v)
-    jac, r = jax.jacfwd(lambda w: (f(w), f(w)), has_aux=True)(v)
+    def twice(w):
+        r = f(w)
+        return r, r
+
+    jac, r = jax.jacfwd(twice, has_aux=True)(v)
     return r, jac
 
 

@@ -109,6 +109,9 @@ def integrate_sample(vector_field, t0, dt: float, y0, args, integrator: Integrat
             term, FusedRK4(), t0, t1, None, y0, args,
             saveat=dfx.SaveAt(t1=True), stepsize_controller=dfx.StepTo(ts=ts),
             max_steps=n, throw=False,
+            # A fixed, small step count: DirectAdjoint supports forward mode (jacfwd, jvp)
+            # as well as reverse mode, at a memory cost bounded by n steps per sample.
+            adjoint=dfx.DirectAdjoint(),
         )
     else:
         sol = dfx.diffeqsolve(

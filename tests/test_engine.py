@@ -198,8 +198,8 @@ def test_grad_wrt_parameter_matches_finite_differences():
     fd = (speed_at_end(0.47 + h) - speed_at_end(0.47 - h)) / (2 * h)
     assert np.isfinite(float(g))
     np.testing.assert_allclose(float(g), float(fd), rtol=1e-5)
-    # and through the steady start (implicit differentiation of the root)
-    g2 = jax.grad(lambda kb: mj.simulate(mj.replace_params(P, k_b=kb), a, u).y_true[-1, 0])(0.47)
+    # and forward mode through the steady start (implicit differentiation of the root)
+    g2 = jax.jacfwd(lambda kb: mj.simulate(mj.replace_params(P, k_b=kb), a, u).y_true[-1, 0])(0.47)
     fd2 = (mj.simulate(mj.replace_params(P, k_b=0.47 + h), a, u).y_true[-1, 0]
            - mj.simulate(mj.replace_params(P, k_b=0.47 - h), a, u).y_true[-1, 0]) / (2 * h)
     np.testing.assert_allclose(float(g2), float(fd2), rtol=1e-5)

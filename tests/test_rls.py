@@ -64,30 +64,43 @@ def test_forgetting_matches_weighted_least_squares():
         np.testing.assert_allclose(state.P, np.linalg.inv(a), rtol=1e-8, atol=1e-12)
 
 
+def _symmetric_float32(phi, y, mu, p0):
+    """The symmetric update run in float32 by hand (rls_init refuses to build it)."""
+    n, m = phi.shape[1], y.shape[1]
+    s0 = RLSState(
+        jnp.full((n, m), 1e-6, jnp.float32),
+        jnp.asarray(p0, jnp.float32) * jnp.eye(n, dtype=jnp.float32),
+        jnp.asarray(mu, jnp.float32),
+    )
+    step = lambda s, xs: (rls_update(s, *xs), None)
+    return jax.lax.scan(step, s0, (phi, y))[0].w
+
+
 def test_float32_paper_p0():
     """Float32 with P(0) = 1e8·I and 250 units: the symmetric update goes wrong (as
-    performance note 6 says); Potter's square-root form, the float32 default, stays close
-    to the float64 solution."""
+    performance note 6 says), so it is refused outside float64; Potter's square-root
+    form, the float32 default, stays close to the float64 solution."""
     phi, y = _gaussian_features(250, width_scale=4.0)
-    ref = np.asarray(fit_rls(phi, y, mu=1.0, p0=1e8, sqrt=False).w)
-    pred_ref = phi @ ref
-    phi32, y32 = jnp.asarray(phi, jnp.float32), jnp.asarray(y, jnp.float32)
-    default = fit_rls(phi32, y32, mu=1.0, p0=1e8)
-    assert isinstance(default, SqrtRLSState) and default.w.dtype == jnp.float32
-    err_sqrt = np.abs(phi @ np.asarray(default.w, np.float64) - pred_ref).max()
-    sym = fit_rls(phi32, y32, mu=1.0, p0=1e8, sqrt=False)
-    err_sym = np.abs(phi @ np.asarray(sym.w, np.float64) - pred_ref).max()
     scale = np.abs(y).max()
-    print(
-        f"float32, H=250, P0=1e8: max prediction error vs float64: symmetric {err_sym:.2e}, "
-        f"square root {err_sqrt:.2e} (targets up to {scale:.2f})"
-    )
-    assert err_sqrt < 1e-2 * scale
-    assert err_sym > 10 * err_sqrt
-    # and with the paper's μ = 0.98
-    ref98 = np.asarray(fit_rls(phi, y, mu=0.98, p0=1e8).w)
-    w98 = np.asarray(fit_rls(phi32, y32, mu=0.98, p0=1e8).w, np.float64)
-    assert np.abs(phi @ (w98 - ref98)).max() < 1e-2 * scale
+    phi32, y32 = jnp.asarray(phi, jnp.float32), jnp.asarray(y, jnp.float32)
+    for mu in (1.0, 0.98):
+        ref = np.asarray(fit_rls(phi, y, mu=mu, p0=1e8, sqrt=False).w)
+        pred_ref = phi @ ref
+        default = fit_rls(phi32, y32, mu=mu, p0=1e8)
+        assert isinstance(default, SqrtRLSState) and default.w.dtype == jnp.float32
+        err_sqrt = np.abs(phi @ np.asarray(default.w, np.float64) - pred_ref).max()
+        sym = jax.jit(_symmetric_float32)(phi32, y32, mu, 1e8)
+        err_sym = np.abs(phi @ np.asarray(sym, np.float64) - pred_ref).max()
+        print(
+            f"float32, H=250, P0=1e8, mu={mu}: max prediction error vs float64: symmetric "
+            f"{err_sym:.2e}, square root {err_sqrt:.2e} (targets up to {scale:.2f})"
+        )
+        assert err_sqrt < 1e-3 * scale
+        assert err_sym > 0.1 * scale
+    with pytest.raises(ValueError, match="needs float64"):
+        fit_rls(phi32, y32, sqrt=False)
+    with pytest.raises(ValueError, match="needs float64"):
+        rls_init(3, 1, dtype=jnp.float32, sqrt=False)
 
 
 def test_init_and_update_pair():

@@ -1,0 +1,505 @@
+"""Batch fault-scenario sweeps: a grid of scenarios run in fixed-shape, compiled chunks.
+
+The grid (fault × signed magnitude × onset × schedule × seed) is a pytree of arrays with
+one leading scenario axis (`ScenarioGrid`). Each chunk of it runs **one** jitted, vmapped
+call, `sweep_kernel`, that does for every scenario:
+
+    closed-loop simulation (`run_scenario`: RAS/PRBS or staircase throttle, FF + PID,
+    the fault injected, sensor noise) -> `diagnose` (independent model, residuals,
+    bands, classifier, isolation) -> `scenario_metrics` (metrics.md) -> a per-sample
+    score for the ROC and its counts on a grid of band scales (`roc_counts`)
+
+and returns only small per-scenario results (`ScenarioResult`): no time series leave the
+device. Chunks are padded to a fixed size (a multiple of the local device count), so one
+compiled executable serves every chunk; they bound memory too.
+
+Failure is data, never an exception (`throw=False` semantics): a scenario whose rollout
+is not `ok` (solver failure, a stalled engine) or whose diagnosis is non-finite gets
+`ok = False`, its metrics are NaN / zero counts, and summaries leave it out (and count
+it). Non-finite measurements are replaced by zeros before the detector sees them, so the
+detector's own finiteness checks (`eqx.error_if`) cannot abort the whole chunk.
+
+Sharding: the scenario axis of a chunk is laid out over the local devices with a
+`NamedSharding` on a 1-D `Mesh` (`axis_types=(AxisType.Auto,)`, performance.md point 4);
+XLA partitions the vmapped kernel along it (each device runs its slice; no communication).
+On a CPU, `XLA_FLAGS=--xla_force_host_platform_device_count=2` (set before importing
+jax) makes two host devices, i.e. both cores.
+
+Multi-process: with `jax.distributed` initialised, each process runs the chunks
+i with i % num_processes == process_id on its own local devices (`my_chunks`).
+
+Protocol of the scores (stated again in `summary.json`):
+
+- *ROC score*: s(k) = max_c min_{j < N} |e_f,c(k−j) − m_c| / h_c, the band exceedance
+  (`band_exceedance`) of each channel held for the detector's N consecutive samples;
+  s(k) > α exactly where the detector with every band scaled by α about its centre alarms,
+  so α = 1 is the detector itself and the grid of α traces its ROC.
+- *Magnitude 0* (no fault): "detected" is an alarm in the fault's nominal detection
+  window [k_on, k_off + grace) — a false detection — so detectability curves start at
+  the false-detection probability; TDR, isolation and their delays are undefined (NaN).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+import mvem_jax as mj
+
+from ._detector import Detector, diagnose
+from ._labels import N_CLASSES
+from ._metrics import roc_counts, scenario_metrics
+from ._scenarios import inputs_of, run_scenario
+
+SCHEDULE_KINDS = ("staircase", "ras", "prbs")
+ROC_SCALES: tuple[float, ...] = (0.0, *(10.0 ** (k / 20.0) for k in range(-20, 41)), math.inf)
+"""Band scale factors α of the ROC grid: 0, 10^-1 … 10^2 (20 per decade, α = 1 exactly),
+∞."""
+STAIRCASE_STEP_DEG = 5.0  # the paper's staircase (section 4.2): 5-deg steps
+_LEAK = mj.FAULT_NAMES.index("air_leak")
+
+
+# ------------------------------------------------------------------------------ the grid
+
+
+@dataclasses.dataclass(frozen=True)
+class FaultAxis:
+    """One `[[fault]]` entry: a fault kind with its magnitudes, onsets and duration."""
+
+    name: str
+    magnitudes: tuple[float, ...]  # signed fractions
+    onsets_s: tuple[float, ...]  # s
+    duration_s: float  # s; inf = to the end of the run
+
+
+@dataclasses.dataclass(frozen=True)
+class ScheduleAxis:
+    """One throttle schedule (`[schedule]`): the RAS bounds and the fuel PRBS amplitude.
+
+    `kind="staircase"` is the paper's staircase: `low_deg` to `high_deg` in 5-deg steps,
+    each held `hold_min_samples`, then back down, repeated (seeds vary the noise only).
+    """
+
+    kind: str = "ras"
+    low_deg: float = 20.0
+    high_deg: float = 60.0
+    hold_min_samples: int = 10
+    hold_max_samples: int = 40
+    amplitude_kg_s: float = 0.0  # fuel PRBS half-height (kind "prbs"), kg/s
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepSpec:
+    """What fixes the kernel's shapes and the scoring protocol (static)."""
+
+    n_samples: int = 2070
+    dt: float = 0.1  # s
+    warmup: int = 50  # samples not scored at the start
+    grace: int = 50  # fault-free samples after a fault not scored as false alarms
+    seed: int = 0  # base seed: scenario seed s uses fold_in(key(seed), s)
+    staircase: bool = False  # every schedule is a staircase (else RAS/PRBS)
+    roc_scales: tuple[float, ...] = ROC_SCALES
+    integrator: mj.Integrator = mj.Integrator()
+
+
+class ScenarioGrid(eqx.Module):
+    """S scenarios, one value per scenario in every field (leading axis S).
+
+    **Fields:** `fault` (index into `FAULT_NAMES`), `magnitude` (signed fraction),
+    `k_on`, `k_off` (fault window [k_on, k_off) in samples), `seed` (realisation index),
+    `schedule_id`, the schedule's `low_deg`, `high_deg`, `hold_min`, `hold_max` (samples)
+    and `amplitude` (fuel PRBS, kg/s), `noise` (relative sensor-noise std), `valid`
+    (False for padding).
+    """
+
+    fault: Int[Array, " S"]
+    magnitude: Float[Array, " S"]
+    k_on: Int[Array, " S"]
+    k_off: Int[Array, " S"]
+    seed: Int[Array, " S"]
+    schedule_id: Int[Array, " S"]
+    low_deg: Float[Array, " S"]
+    high_deg: Float[Array, " S"]
+    hold_min: Int[Array, " S"]
+    hold_max: Int[Array, " S"]
+    amplitude: Float[Array, " S"]
+    noise: Float[Array, " S"]
+    valid: Bool[Array, " S"]
+
+    @property
+    def size(self) -> int:
+        return int(np.shape(self.fault)[0])
+
+
+def make_grid(faults: Sequence[FaultAxis], schedules: Sequence[ScheduleAxis], n_seeds: int,
+              noise: float, spec: SweepSpec) -> ScenarioGrid:
+    """The full grid as NumPy arrays, in the order fault entry → magnitude → onset →
+    schedule → seed (seed fastest). Onsets and durations are resolved to whole samples
+    (round(t / dt)); the window is cut at the end of the run."""
+    if spec.staircase != all(s.kind == "staircase" for s in schedules):
+        raise ValueError("`spec.staircase` must be True exactly when every schedule is a "
+                         "staircase")
+    rows = []
+    for fa in faults:
+        i = mj.fault_index(fa.name)
+        for m in fa.magnitudes:
+            for on in fa.onsets_s:
+                k_on = int(round(on / spec.dt))
+                k_off = (spec.n_samples if math.isinf(fa.duration_s)
+                         else min(spec.n_samples, k_on + int(round(fa.duration_s / spec.dt))))
+                for j, sc in enumerate(schedules):
+                    for s in range(n_seeds):
+                        rows.append((i, m, k_on, k_off, s, j, sc.low_deg, sc.high_deg,
+                                     sc.hold_min_samples, sc.hold_max_samples,
+                                     sc.amplitude_kg_s if sc.kind == "prbs" else 0.0))
+    if not rows:
+        raise ValueError("the sweep grid is empty")
+    cols = list(zip(*rows))
+    i32 = lambda c: np.asarray(c, np.int32)
+    f64 = lambda c: np.asarray(c, np.float64)
+    n = len(rows)
+    return ScenarioGrid(
+        fault=i32(cols[0]), magnitude=f64(cols[1]), k_on=i32(cols[2]), k_off=i32(cols[3]),
+        seed=i32(cols[4]), schedule_id=i32(cols[5]), low_deg=f64(cols[6]),
+        high_deg=f64(cols[7]), hold_min=i32(cols[8]), hold_max=i32(cols[9]),
+        amplitude=f64(cols[10]), noise=np.full(n, float(noise)), valid=np.ones(n, bool))
+
+
+def take(grid: ScenarioGrid, index: np.ndarray) -> ScenarioGrid:
+    """The scenarios `index` of a NumPy grid (fancy indexing on every field)."""
+    return jax.tree.map(lambda x: np.asarray(x)[index], grid)
+
+
+def pad_chunk(grid: ScenarioGrid, start: int, size: int) -> tuple[ScenarioGrid, int]:
+    """Scenarios [start, start + size) of `grid`, padded to `size` with copies of the last
+    real one marked `valid=False`. **Returns:** `(chunk, n_real)`."""
+    stop = min(start + size, grid.size)
+    idx = np.arange(start, start + size)
+    idx = np.minimum(idx, stop - 1)
+    chunk = take(grid, idx)
+    valid = np.arange(size) < stop - start
+    return eqx.tree_at(lambda g: g.valid, chunk, valid), stop - start
+
+
+# ------------------------------------------------------------------------------ the kernel
+
+
+class ScenarioResult(eqx.Module):
+    """Per-scenario results of `sweep_kernel` (a leading chunk axis under `vmap`).
+
+    Rates and delays are NaN where undefined or where `ok` is False; counts are 0 where
+    `ok` is False, so sums over scenarios pool only good ones.
+    """
+
+    ok: Bool[Array, ""]
+    detected: Bool[Array, ""]
+    delay_s: Float[Array, ""]
+    tdr: Float[Array, ""]
+    far: Float[Array, ""]
+    isolated_as: Int[Array, ""]  # most frequent decision over the alarmed fault samples
+    isolated: Bool[Array, ""]
+    isolation_delay_s: Float[Array, ""]
+    peak_score: Float[Array, ""]  # max ROC score over the scored detection window
+    n_faulty: Int[Array, ""]
+    n_detected: Int[Array, ""]
+    n_fault_free: Int[Array, ""]
+    n_false_alarms: Int[Array, ""]
+    isolation_correct: Int[Array, ""]
+    isolation_detected: Int[Array, ""]
+    confusion: Int[Array, "k k"]  # C[i, j]: samples of true class j decided as i
+    roc_detected: Int[Array, " t"]
+    roc_false_alarms: Int[Array, " t"]
+
+
+def consecutive_score(filtered: Float[Array, "N c"], lower, upper,
+                      n_consecutive: int) -> Float[Array, " N"]:
+    """The ROC score of the module docstring: per channel `band_exceedance` held for
+    `n_consecutive` samples (running minimum), then the worst channel. For
+    `n_consecutive = 1` it is `band_exceedance` itself."""
+    centre = 0.5 * (lower + upper)
+    half = 0.5 * (upper - lower)
+    s = jnp.abs(filtered - centre) / half  # (N, c)
+    held = s
+    for j in range(1, int(n_consecutive)):  # static, small (the detector's N)
+        shifted = jnp.concatenate([jnp.full((j, s.shape[1]), -jnp.inf, s.dtype), s[:-j]])
+        held = jnp.minimum(held, shifted)
+    return jnp.max(held, axis=1)
+
+
+def _staircase(n: int, low, high, hold, dtype):
+    """Up from `low` to `high` in 5-deg steps, each held `hold` samples, and back down,
+    repeated; traced bounds and hold (so one compile serves every staircase)."""
+    n_levels = jnp.floor((high - low) / STAIRCASE_STEP_DEG + 1e-9).astype(jnp.int32) + 1
+    period = jnp.maximum(2 * n_levels - 2, 1)
+    seg = (jnp.arange(n, dtype=jnp.int32) // hold) % period
+    level = jnp.where(seg < n_levels, seg, period - seg)
+    return jnp.minimum(low + STAIRCASE_STEP_DEG * level.astype(dtype), high)
+
+
+def _fault_set(sc: ScenarioGrid, dt: float, dtype) -> mj.FaultSet:
+    sel = jnp.arange(len(mj.FAULT_NAMES)) == sc.fault
+    zero = jnp.zeros((), dtype)
+    # Half a sample early, like `table4_faults`: the window is samples k_on .. k_off-1.
+    on = (sc.k_on.astype(dtype) - 0.5) * dt
+    end = (sc.k_off.astype(dtype) - 0.5) * dt
+    return mj.FaultSet(jnp.where(sel, sc.magnitude.astype(dtype), zero),
+                       jnp.where(sel, on, zero), jnp.where(sel, end, jnp.inf))
+
+
+def simulate_one(params, controller, sc: ScenarioGrid, spec: SweepSpec) -> mj.Trajectory:
+    """The closed-loop rollout of one scenario (as `run_scenario` does it)."""
+    dtype = jnp.result_type(params.p_a)
+    key = jax.random.fold_in(jax.random.key(spec.seed), sc.seed)
+    faults = _fault_set(sc, spec.dt, dtype)
+    if spec.staircase:
+        _, k_noise = jax.random.split(key)  # same split as `run_scenario`
+        throttle = _staircase(spec.n_samples, sc.low_deg.astype(dtype),
+                              sc.high_deg.astype(dtype), sc.hold_min, dtype)
+        return mj.simulate_closed_loop(params, controller, throttle, dt=spec.dt,
+                                       faults=faults, noise=sc.noise.astype(dtype),
+                                       key=k_noise, integrator=spec.integrator)
+    schedule = dict(low_deg=sc.low_deg.astype(dtype), high_deg=sc.high_deg.astype(dtype),
+                    hold_min_samples=sc.hold_min, hold_max_samples=sc.hold_max)
+    return run_scenario(params, controller, key, faults, sc.amplitude.astype(dtype),
+                        sc.noise.astype(dtype), n_samples=spec.n_samples, dt=spec.dt,
+                        schedule=schedule, integrator=spec.integrator)
+
+
+def _finite(*xs) -> Bool[Array, ""]:
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in xs]))
+
+
+def score_one(det: Detector, traj: mj.Trajectory, sc: ScenarioGrid,
+              spec: SweepSpec) -> ScenarioResult:
+    """Diagnose one rollout and score it (metrics.md, protocol of the module docstring)."""
+    n, W, G, dt = spec.n_samples, spec.warmup, spec.grace, spec.dt
+    u, y = inputs_of(traj), traj.y_meas
+    sim_ok = traj.ok & _finite(u, y)
+    # A failed rollout may hold NaN/inf: the detector checks its inputs with eqx.error_if,
+    # which would abort the whole chunk, so it sees zeros there (its result is discarded).
+    u = jnp.where(jnp.isfinite(u), u, 0.0)
+    y = jnp.where(jnp.isfinite(y), y, 0.0)
+    d = diagnose(det, u, y)
+    ok = sim_ok & _finite(d.y_hat, d.filtered, d.scores_filtered)
+    labels = traj.label
+    m = scenario_metrics(d.alarm, labels, dt=dt, warmup=W, grace=G, decision=d.decision,
+                         max_events=1)
+    fdt = d.filtered.dtype
+    k = jnp.arange(n)
+    live = k >= W
+    in_fault = (k >= sc.k_on) & (k < sc.k_off)
+    in_window = (k >= sc.k_on) & (k < jnp.minimum(sc.k_off + G, n))
+    # magnitude 0: the nominal window's false detection (module docstring)
+    hits = d.alarm & live & in_window
+    any_hit = jnp.any(hits)
+    nominal_delay = jnp.where(any_hit, (jnp.argmax(hits) - sc.k_on).astype(fdt) * dt,
+                              jnp.nan)
+    faulty = sc.magnitude != 0
+    detected = jnp.where(faulty, m.events.detected[0], any_hit)
+    delay = jnp.where(faulty, m.events.detection_delay[0], nominal_delay)
+    w = (d.alarm & live & in_fault).astype(fdt)
+    hist = w @ jax.nn.one_hot(d.decision, N_CLASSES, dtype=fdt)
+    isolated_as = jnp.where(jnp.sum(w) > 0, jnp.argmax(hist), 0).astype(jnp.int32)
+    nan = jnp.full((), jnp.nan, fdt)
+    isolated = faulty & m.events.isolated[0]
+    iso_delay = jnp.where(faulty, m.events.isolation_delay[0], nan)
+
+    score = consecutive_score(d.filtered, det.thresholds.lower, det.thresholds.upper,
+                              det.n_consecutive)
+    peak = jnp.max(jnp.where(live & in_window, score, -jnp.inf))
+    scales = jnp.asarray(spec.roc_scales, fdt)
+    roc = roc_counts(score, labels, scales, warmup=W, grace=G)
+
+    c = m.counts
+    izero = lambda x: jnp.where(ok, x, jnp.zeros_like(x))
+    fnan = lambda x: jnp.where(ok, x, nan)
+    return ScenarioResult(
+        ok=ok, detected=ok & detected, delay_s=fnan(delay), tdr=fnan(m.tdr),
+        far=fnan(m.far), isolated_as=jnp.where(ok, isolated_as, -1),
+        isolated=ok & isolated, isolation_delay_s=fnan(iso_delay), peak_score=fnan(peak),
+        n_faulty=izero(c.n_faulty), n_detected=izero(c.n_detected),
+        n_fault_free=izero(c.n_fault_free), n_false_alarms=izero(c.n_false_alarms),
+        isolation_correct=izero(m.isolation_correct),
+        isolation_detected=izero(m.isolation_detected),
+        confusion=izero(m.confusion_counts), roc_detected=izero(roc.n_detected),
+        roc_false_alarms=izero(roc.n_false_alarms))
+
+
+def sweep_kernel(det: Detector, params, controller, chunk: ScenarioGrid, *,
+                 spec: SweepSpec) -> ScenarioResult:
+    """Simulate, diagnose and score every scenario of `chunk` (vmapped; jit it)."""
+
+    def one(sc):
+        return score_one(det, simulate_one(params, controller, sc, spec), sc, spec)
+
+    return jax.vmap(one)(chunk)
+
+
+# ------------------------------------------------------------------------------ the driver
+
+
+def local_mesh(devices=None) -> jax.sharding.Mesh:
+    """A 1-D mesh named `"scenario"` over `devices` (default: this process's devices)."""
+    devices = list(jax.local_devices() if devices is None else devices)
+    return jax.sharding.Mesh(np.array(devices), ("scenario",),
+                             axis_types=(jax.sharding.AxisType.Auto,))
+
+
+def padded_chunk_size(chunk: int, n_devices: int) -> int:
+    """`chunk` rounded up to a multiple of the device count."""
+    return -(-int(chunk) // n_devices) * n_devices
+
+
+def my_chunks(n_chunks: int, process_id: int = 0, num_processes: int = 1) -> list[int]:
+    """The chunks of one process: chunk i goes to process i % num_processes."""
+    return [i for i in range(n_chunks) if i % num_processes == process_id]
+
+
+@dataclasses.dataclass
+class SweepRun:
+    """What `run_sweep` returns: per-scenario results of this process's chunks."""
+
+    index: np.ndarray  # (R,) scenario indices into the grid, ascending
+    results: dict[str, np.ndarray]  # ScenarioResult fields, leading axis R
+    chunk: int  # padded chunk size
+    n_chunks: int  # of the whole grid
+    chunks: list[int]  # this process's chunk indices
+    n_devices: int
+    compile_s: float
+    run_s: float  # wall time of the chunk loop (after compile)
+
+    @property
+    def scenarios_per_s(self) -> float:
+        return len(self.index) / self.run_s if self.run_s > 0 else math.nan
+
+
+class SweepKernel:
+    """`sweep_kernel` compiled once for one chunk shape on one mesh (reuse it)."""
+
+    def __init__(self, det, params, controller, spec: SweepSpec, chunk: int, devices=None):
+        self.mesh = local_mesh(devices)
+        self.n_devices = self.mesh.devices.size
+        self.chunk = padded_chunk_size(chunk, self.n_devices)
+        P = jax.sharding.PartitionSpec
+        self.sharded = jax.sharding.NamedSharding(self.mesh, P("scenario"))
+        rep = jax.sharding.NamedSharding(self.mesh, P())
+        self.consts = jax.device_put((det, params, controller), rep)
+        self.spec = spec
+        self._fn = jax.jit(functools.partial(sweep_kernel, spec=spec),
+                           in_shardings=(rep, rep, rep, self.sharded),
+                           out_shardings=self.sharded)
+        self._compiled = None
+        self.compile_s = math.nan
+
+    def put(self, chunk: ScenarioGrid) -> ScenarioGrid:
+        return jax.device_put(chunk, self.sharded)
+
+    def compile(self, example: ScenarioGrid):
+        if self._compiled is None:
+            t = time.perf_counter()
+            self._compiled = self._fn.lower(*self.consts, self.put(example)).compile()
+            self.compile_s = time.perf_counter() - t
+        return self._compiled
+
+    def __call__(self, chunk: ScenarioGrid) -> ScenarioResult:
+        return self.compile(chunk)(*self.consts, self.put(chunk))
+
+
+def run_sweep(det: Detector, params, controller, grid: ScenarioGrid, spec: SweepSpec, *,
+              chunk: int = 1024, devices=None, process_id: int = 0, num_processes: int = 1,
+              progress: bool = True, kernel: SweepKernel | None = None) -> SweepRun:
+    """Run this process's share of `grid` chunk by chunk.
+
+    **Arguments:**
+
+    - `det`, `params`, `controller`: the detector, the engine and its ECU.
+    - `grid`: a NumPy `ScenarioGrid` (`make_grid`).
+    - `spec`: the static `SweepSpec`.
+    - `chunk`: scenarios per compiled call (rounded up to a multiple of the devices).
+    - `devices`: the devices to shard over (default: all local devices).
+    - `process_id`, `num_processes`: this process's share (chunk i → process i % P).
+    - `progress`: a tqdm bar over chunks with scenarios per second.
+    - `kernel`: a `SweepKernel` to reuse (else one is built and compiled).
+
+    **Returns:** a `SweepRun`.
+    """
+    kern = kernel or SweepKernel(det, params, controller, spec, chunk, devices)
+    size = kern.chunk
+    n_chunks = -(-grid.size // size)
+    mine = my_chunks(n_chunks, process_id, num_processes)
+    if mine:
+        kern.compile(pad_chunk(grid, mine[0] * size, size)[0])
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=sum(min(size, grid.size - i * size) for i in mine), unit="scen",
+                   desc=f"sweep (process {process_id})" if num_processes > 1 else "sweep",
+                   dynamic_ncols=True)
+    index, parts = [], []
+    t0 = time.perf_counter()
+    pending = None  # (chunk index, n_real, result on device): dispatch one ahead
+
+    def collect(item):
+        i, n_real, res = item
+        res = jax.device_get(res)
+        parts.append(jax.tree.map(lambda x: np.asarray(x)[:n_real], res))
+        index.append(np.arange(i * size, i * size + n_real))
+        if bar is not None:
+            bar.update(n_real)
+            el = time.perf_counter() - t0
+            bar.set_postfix_str(f"{sum(len(x) for x in index) / el:.1f} scen/s")
+
+    for i in mine:
+        c, n_real = pad_chunk(grid, i * size, size)
+        res = kern(c)
+        if pending is not None:
+            collect(pending)
+        pending = (i, n_real, res)
+    if pending is not None:
+        collect(pending)
+    run_s = time.perf_counter() - t0
+    if bar is not None:
+        bar.close()
+    if parts:
+        merged = jax.tree.map(lambda *x: np.concatenate(x), *parts)
+        results = {f.name: getattr(merged, f.name) for f in dataclasses.fields(merged)}
+        idx = np.concatenate(index)
+    else:
+        results, idx = {}, np.zeros(0, np.int64)
+    return SweepRun(idx, results, size, n_chunks, mine, kern.n_devices, kern.compile_s, run_s)
+
+
+def bytes_per_scenario(n_samples: int, itemsize: int = 8, n_roc: int = len(ROC_SCALES)) -> int:
+    """A conservative estimate of the device memory one scenario of a chunk needs: the
+    rollout (state, inputs, outputs, faults, controller terms: ~32 values per sample), the
+    diagnosis (~36), the metrics' one-hot and window masks (~16), all at `itemsize`, plus
+    the ROC's (thresholds × samples) booleans; times 2 for temporaries."""
+    per_sample = (32 + 36 + 16) * itemsize + 2 * n_roc
+    return 2 * int(n_samples) * per_sample
+
+
+def available_memory_bytes() -> int | None:
+    """MemAvailable from /proc/meminfo (None where unknown)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        import os
+
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
