@@ -159,7 +159,7 @@ def write_figures(out, cfg, trajs, role, test_idx, diag, thresholds, model, tabl
     axs[0].set_title("Table 2")
     mae = metrics["model"]["mae_scaled"]
     x = np.arange(4)
-    axs[1].bar(x - 0.2, [mae[o] for o in OUTPUTS], 0.4, label="ours (RLS)")
+    axs[1].bar(x - 0.2, [mae[o] or np.nan for o in OUTPUTS], 0.4, label="ours (RLS)")
     axs[1].bar(x + 0.2, [PAPER_TABLE5[o] for o in OUTPUTS], 0.4, label="paper Table 5")
     axs[1].set_yscale("log")
     axs[1].set_xticks(x, OUTPUTS)
@@ -216,7 +216,8 @@ def write_report(out: Path, cfg, m: dict, figs: dict) -> None:
     w(f"- Sensor noise: {cfg.noise:.1%} relative std on all four sensors (the paper gives no "
       "level). Modelling data: RAS throttle in [20, 60]° plus a PRBS of "
       f"±{cfg.prbs_amplitude:g} kg/s on the fuel; {cfg.n_samples} samples.")
-    w(f"- Model: {cfg.hidden} Gaussian units, regressors `{cfg.spec}`, K-means centres, "
+    w(f"- Model: {cfg.hidden} Gaussian units{' plus a linear tail (y = Wφ + A·x + b)' if cfg.linear else ''}, "
+      f"regressors `{cfg.spec}`, K-means centres, "
       f"p-nearest width ×{cfg.width_scale}, RLS with μ = {cfg.rls_mu}, P(0) = 1e8·I.")
     w(f"- Residuals: scaled modelling errors (eq. 14 ranges), low-pass μ = {cfg.filter_mu} "
       f"(eq. 16); bands from pooled fault-free filtered residuals: {m['thresholds']['rule']};"
@@ -259,9 +260,10 @@ def write_report(out: Path, cfg, m: dict, figs: dict) -> None:
       + "".join(f" {k} |" for k in mm["variants"]) + " paper Table 5 |")
     w("|---" * (5 + len(mm["variants"])) + "|")
     for o in OUTPUTS:
-        w(f"| {o} | {mm['mae_scaled'][o]:.4f} | {mm['mae_scaled_dependent'][o]:.4f} | "
-          f"{mm['mae_scaled_noisy_validation'][o]:.4f} |"
-          + "".join(f" {v[o]:.4f} |" for v in mm["variants"].values())
+        mf = lambda v: "diverged" if v is None else f"{v:.4f}"
+    w(f"| {o} | {mf(mm['mae_scaled'][o])} | {mf(mm['mae_scaled_dependent'][o])} | "
+          f"{mf(mm['mae_scaled_noisy_validation'][o])} |"
+          + "".join(f" {mf(v[o])} |" for v in mm["variants"].values())
           + f" {PAPER_TABLE5[o]} |")
     w(f"\n{mm['protocol']}. The paper's text gives the AFR MAE as 0.0029 in section 4.3 and "
       "0.029 in Table 5.\n")

@@ -28,7 +28,7 @@ TRUTH_SPREAD = 0.10  # truth = default · (1 + U(−0.1, 0.1))
 START_OFFSET = 0.20  # start = truth · (1 ± 0.2)
 FUEL_PRBS_KG_S = 3e-5  # ±5 % of the fuel at 20°, ±1 % at 60°
 NOISE_FREE_TARGET = 0.02  # issue 7: within 2 % for identifiable parameters
-IDENTIFIABLE_SE = 0.01  # "identifiable": predicted relative s.e. < 1 % at noise 0.005
+IDENTIFIABLE_SE = 0.02  # "identifiable": predicted relative s.e. < 2 % at noise 0.005
 
 
 def _x64():
@@ -99,12 +99,14 @@ def main(*, quick: bool = False, seed: int = 0, out_dir: str | Path = "results/f
           f"{float(throttle.max()):.1f} deg ({time.perf_counter() - t0:.1f} s)")
 
     runs = []
+    noisy = {}
     for noise in noise_levels:
         if noise > 0:
             traj = mj.simulate(truth_params, throttle, fuel, integrator=integrator,
                                noise=noise, key=jax.random.fold_in(k_noise, int(1e6 * noise)))
         else:
             traj = clean
+        noisy[noise] = traj
         for loss in losses:
             t0 = time.perf_counter()
             res = fit_parameters(traj, labels, start=start, truth=truth, loss=loss,
@@ -116,7 +118,9 @@ def main(*, quick: bool = False, seed: int = 0, out_dir: str | Path = "results/f
 
     collinear = None
     if not quick:
-        collinear = _collinear_demo(mj, fit_parameters, truth_params, clean, integrator)
+        collinear = {f"noise_{noise:g}": _collinear_demo(mj, fit_parameters, truth_params,
+                                                          noisy[noise], integrator, noise)
+                     for noise in (0.0, max(noise_levels))}
 
     summary = _summary(runs, labels)
     out = {
@@ -149,16 +153,21 @@ def _params_with(mj, base, slots, values):
     return mj.replace_params(base, **fields)
 
 
-def _collinear_demo(mj, fit_parameters, truth_params, traj, integrator) -> dict:
+def _collinear_demo(mj, fit_parameters, truth_params, traj, integrator, noise) -> dict:
     """H_u and eta_n[0] enter the indicated power almost only as a product (η_n =
-    c0·(1 − c1·n^−c2) + offset): a nearly singular Hessian, correlation ≈ −1."""
+    c0·(1 − c1·n^−c2) + offset): a nearly singular Hessian, correlation ≈ −1. Noise-free
+    the pair is still found (the offset breaks the tie); with noise the two wander
+    together along the valley and only the product is determined."""
     truth = {"H_u": float(truth_params.H_u), "eta_n[0]": float(truth_params.eta_n[0])}
-    start = {"H_u": truth["H_u"] * 1.1, "eta_n[0]": truth["eta_n[0]"] * 0.9}
+    start = {"H_u": truth["H_u"] * 1.2, "eta_n[0]": truth["eta_n[0]"] * 0.8}
     res = fit_parameters(traj, ["H_u", "eta_n[0]"], start=start, truth=truth, loss="full",
                          params=truth_params, integrator=integrator)
-    print("\ncollinear pair (H_u, eta_n[0]), full loss, noise-free:")
+    print(f"\ncollinear pair (H_u, eta_n[0]), full loss, noise {noise:g}:")
     print(res.table())
-    return res.to_dict()
+    product = float(res.estimate[0] * res.estimate[1] / (truth["H_u"] * truth["eta_n[0]"]))
+    print(f"product H_u·eta_n[0] / truth − 1 = {product - 1:+.2e}; "
+          f"correlation {res.correlation[0, 1]:+.5f}")
+    return {**res.to_dict(), "product_rel_error": product - 1.0}
 
 
 def _summary(runs, labels) -> dict:
@@ -192,52 +201,77 @@ def _figure(runs, labels, noise_levels, losses, path) -> Path:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    fig, axes = plt.subplots(1, 3, figsize=(16, 4.8))
-    ax = axes[0]
+    floor = 1e-6  # % : noise-free errors are rounding (~1e-12 %); drawn at this floor
+    fig, axes = plt.subplots(2, 2, figsize=(13, 9))
+    run = {(r["loss"], r["noise"]): r for r in runs}
+
+    ax = axes[0, 0]
     x = np.arange(len(labels))
-    n_bars = len(noise_levels) * len(losses)
-    width = 0.8 / n_bars
+    width = 0.8 / (len(noise_levels) * len(losses))
     i = 0
     for loss in losses:
         for noise in noise_levels:
-            r = next(r for r in runs if r["loss"] == loss and r["noise"] == noise)
+            r = run[loss, noise]
             err = np.array([abs(r["parameters"][n]["rel_error"]) for n in labels]) * 100
-            se = np.array([r["parameters"][n]["rel_std_error"] or 0.0 for n in labels]) * 100
-            err = np.maximum(err, 1e-8)
             pos = x - 0.4 + width * (i + 0.5)
-            ax.bar(pos, err, width, label=f"{loss.replace('_', ' ')}, noise {noise:g}",
-                   hatch="//" if loss == "full" else None, alpha=0.85)
+            ax.bar(pos, np.maximum(err, floor), width, alpha=0.85,
+                   hatch="//" if loss == "full" else None,
+                   label=f"{loss.replace('_', ' ')}, noise {noise:g}")
             if noise > 0:
-                ax.plot(pos, 2 * se, "k_", markersize=8)
+                se = np.array([r["parameters"][n]["rel_std_error"] or 0.0 for n in labels])
+                ax.plot(pos, 200 * se, "k_", markersize=9)
             i += 1
-    ax.axhline(100 * NOISE_FREE_TARGET, color="r", lw=0.8, ls="--")
+    ax.axhline(100 * NOISE_FREE_TARGET, color="r", lw=0.8, ls="--", label="2 % target")
     ax.set_yscale("log")
+    ax.set_ylim(floor / 2, None)
     ax.set_xticks(x, labels, rotation=30)
-    ax.set_ylabel("|estimate/truth − 1| [%]  (black: 2 × std error)")
-    ax.set_title("Recovery from ±20 % starts")
-    ax.legend(fontsize=7)
+    ax.set_ylabel("|estimate/truth − 1| [%]")
+    ax.set_title(f"Recovery from ±20 % starts (black: 2 × std error; noise-free at the "
+                 f"{floor:g} % floor)", fontsize=9)
+    ax.legend(fontsize=7, ncol=2)
 
-    ax = axes[1]
+    ax = axes[0, 1]
+    noisy = [n for n in noise_levels if n > 0]
+    for k, name in enumerate(labels):
+        color = f"C{k}"
+        for loss, marker in zip(losses, ("o", "s")):
+            err = [abs(run[loss, n]["parameters"][name]["rel_error"]) * 100 for n in noisy]
+            ax.loglog(noisy, err, marker + ("-" if loss == losses[0] else ":"), color=color,
+                      label=name if loss == losses[0] else None)
+        clean = run[losses[0], 0.0] if (losses[0], 0.0) in run else run[losses[0], noisy[0]]
+        unit = clean["parameters"][name]["rel_se_unit_noise"]
+        ax.loglog(noisy, [100 * n * unit for n in noisy], "--", color=color, lw=0.8)
+    ax.set_xlabel("relative sensor noise (std)")
+    ax.set_ylabel("|error| [%]")
+    ax.set_title("Degradation with noise (markers: " + ", ".join(
+        f"{m} {loss.replace('_', ' ')}" for loss, m in zip(losses, ("o", "s")))
+        + "; dashed: predicted 1σ)", fontsize=9)
+    ax.legend(fontsize=7, ncol=2)
+
+    ax = axes[1, 0]
     for loss in losses:
-        r = next(r for r in runs if r["loss"] == loss and r["noise"] == 0.0)
+        r = run[loss, noise_levels[0]]
         eig = np.array(r["eigenvalues"], float)
         ax.semilogy(np.arange(1, eig.size + 1), eig, "o-",
-                    label=f"{loss.replace('_', ' ')}: cond {r['condition_number']:.3g}")
+                    label=f"{loss.replace('_', ' ')}: condition {r['condition_number']:.3g}")
+    ax.set_xticks(np.arange(1, len(labels) + 1))
     ax.set_xlabel("eigenvalue index (ascending)")
     ax.set_ylabel("eigenvalue of J^T J (θ = log p/p_start)")
-    ax.set_title("Gauss–Newton Hessian at the solution (noise-free)")
+    ax.set_title(f"Gauss–Newton Hessian at the solution (noise {noise_levels[0]:g})",
+                 fontsize=9)
     ax.legend(fontsize=8)
 
-    ax = axes[2]
-    r = next(r for r in runs if r["loss"] == losses[0] and r["noise"] == 0.0)
+    ax = axes[1, 1]
+    r = run[losses[0], noise_levels[0]]
     corr = np.array(r["correlation"], float)
     im = ax.imshow(corr, vmin=-1, vmax=1, cmap="RdBu_r")
     ax.set_xticks(range(len(labels)), labels, rotation=45)
     ax.set_yticks(range(len(labels)), labels)
     for a in range(len(labels)):
         for b in range(len(labels)):
-            ax.text(b, a, f"{corr[a, b]:.2f}", ha="center", va="center", fontsize=7)
-    ax.set_title(f"correlation of the estimates ({losses[0].replace('_', ' ')})")
+            ax.text(b, a, f"{corr[a, b]:.2f}", ha="center", va="center", fontsize=7,
+                    color="w" if abs(corr[a, b]) > 0.6 else "k")
+    ax.set_title(f"correlation of the estimates ({losses[0].replace('_', ' ')})", fontsize=9)
     fig.colorbar(im, ax=ax, fraction=0.046)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

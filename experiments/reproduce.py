@@ -35,7 +35,9 @@ class Config:
     prbs_amplitude: float = 5e-5  # kg/s on the fuel of the modelling data (paper section 1)
     hidden: int = 15  # model RBF units (paper: 15)
     spec: str = "paper_text"  # regressor lags (paper: 1st order inputs, 2nd order outputs)
-    width_scale: float = 3.0  # factor on the p-nearest width (1 = the rule as published)
+    width_scale: float = 5.0  # factor on the p-nearest width (1 = the rule as published)
+    linear: bool = True  # a linear tail y = Wφ + A·x + b (experiments/rbf_model.py: 3-5x
+    #                      lower free-run MAE at 15 units; False = the paper's pure RBF)
     rls_mu: float = 1.0  # model RLS forgetting factor (the paper's 0.98 is reported too)
     filter_mu: float = 0.9  # eq. 16 low-pass constant
     warmup: int = 50  # samples not scored at the start (filters and model settle)
@@ -43,7 +45,7 @@ class Config:
     n_consecutive: int = 3  # samples outside the band before an alarm
     quantile: float = 0.999  # threshold rule: quantile of fault-free filtered residuals...
     margin: float = 0.1  # ...plus this relative margin (Fault Diagnosis Toolbox habit)
-    classifier_hidden: tuple[int, ...] = (25, 50, 100, 250)  # candidates (paper: 250)
+    classifier_hidden: tuple[int, ...] = (50, 150, 250)  # candidates (the paper's; it chose 250)
     classifier_onset: int = 100  # sample at which each classifier set's fault starts
     isolation_threshold: float = 0.1  # paper
     extra_seeds: int = 5  # fresh realisations of the Table 4 sequence
@@ -169,9 +171,10 @@ def train(cfg: Config, seed: int = 0, stages: Stages | None = None, n_test: int 
     i_tr, i_vc = role["train"], role["val_clean"]
     key = jax.random.key(base + 7)
 
-    def fit(spec=cfg.spec, mu=cfg.rls_mu, hidden=cfg.hidden):
+    def fit(spec=cfg.spec, mu=cfg.rls_mu, hidden=cfg.hidden, linear=cfg.linear):
         return fdi.fit_narx_rls(U[i_tr], Y[i_tr], hidden, spec, key=key, mu=mu,
-                                width_scale=cfg.width_scale, n_init=cfg.kmeans_restarts)
+                                width_scale=cfg.width_scale, n_init=cfg.kmeans_restarts,
+                                linear=linear)
 
     model = fit()
     lo, hi = np.asarray(model.y_scaler.lo), np.asarray(model.y_scaler.hi)
@@ -180,9 +183,13 @@ def train(cfg: Config, seed: int = 0, stages: Stages | None = None, n_test: int 
         pred = (fdi.predict_dependent(m, U[i], Y[i]) if dependent
                 else fdi.predict_independent(m, U[i], Y[i]))
         err = np.abs(np.asarray(pred - Y[i]))[m.max_lag:] / (hi - lo)
-        return dict(zip(OUTPUTS, err.mean(0).tolist()))
+        mean = err.mean(0)
+        # a free run that left the data's range has diverged: say so, not a huge number
+        return {o: (float(v) if np.isfinite(v) and v < 1.0 else None)
+                for o, v in zip(OUTPUTS, mean)}
 
     model_info = {"method": "rls", "hidden": cfg.hidden, "spec": cfg.spec, "rls_mu": cfg.rls_mu,
+                  "linear_tail": cfg.linear,
                   "width_scale": cfg.width_scale, "mae_scaled": mae(model),
                   "mae_scaled_noisy_validation": mae(model, role["val"]),
                   "mae_scaled_dependent": mae(model, dependent=True),
@@ -190,10 +197,14 @@ def train(cfg: Config, seed: int = 0, stages: Stages | None = None, n_test: int 
                               "another seed, outputs scaled by the training min/max (eq. 14)"}
     variants = {}
     if cfg.compare_paper_settings:
-        variants["paper mu=0.98"] = mae(fit(mu=0.98))
+        variants["pure RBF (no linear tail)"] = mae(fit(linear=False))
+        variants["paper design (pure RBF, mu=0.98, width x1)"] = mae(
+            fdi.fit_narx_rls(U[i_tr], Y[i_tr], cfg.hidden, cfg.spec, key=key, mu=0.98,
+                             n_init=cfg.kmeans_restarts))
         variants["16 inputs (paper_16)"] = mae(fit(spec="paper_16"))
     model_info["variants"] = variants
-    st.done("free-run MAE " + ", ".join(f"{k} {v:.4f}" for k, v in model_info["mae_scaled"].items()))
+    st.done("free-run MAE " + ", ".join(f"{k} {v:.4f}" if v is not None else f"{k} diverged"
+                                        for k, v in model_info["mae_scaled"].items()))
 
     st.start(STAGES[3])
     ff_roles = ["val", "cls_train:no_fault", "cls_val:no_fault"]

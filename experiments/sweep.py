@@ -386,7 +386,7 @@ def load_config(path) -> SweepConfig:
 
 
 def check_memory(chunk: int, samples: int, n_devices: int = 1, available: int | None = None,
-                 itemsize: int = 8) -> None:
+                 itemsize: int = 8, multiple: int = 1) -> None:
     """Raise `ChunkTooLargeError` when a chunk would not fit in memory (estimate of
     `fdi._sweep.bytes_per_scenario`)."""
     from fdi import _sweep
@@ -395,7 +395,7 @@ def check_memory(chunk: int, samples: int, n_devices: int = 1, available: int | 
     if available is None:
         return
     per = _sweep.bytes_per_scenario(samples, itemsize)
-    size = _sweep.padded_chunk_size(chunk, n_devices)
+    size = _sweep.padded_chunk_size(chunk, n_devices, multiple)
     if size * per > MEMORY_FRACTION * available:
         most = max(int(MEMORY_FRACTION * available // per), 0)
         raise ChunkTooLargeError(
@@ -493,6 +493,12 @@ def _f(x) -> str:
     return "" if math.isnan(x) else repr(x)
 
 
+def _d(x) -> str:
+    """A delay: a multiple of dt, rounded to 1e-9 s (so 1.2000000000000002 reads 1.2)."""
+    x = float(x)
+    return "" if math.isnan(x) else repr(round(x, 9))
+
+
 def _b(x) -> str:
     return "true" if bool(x) else "false"
 
@@ -513,10 +519,10 @@ def csv_rows(grid, index: np.ndarray, res: dict, spec) -> list[list[str]]:
             str(int(grid.seed[i])), str(int(grid.schedule_id[i])),
             "ok" if ok else "failed",
             _b(res["detected"][r]) if ok else "",
-            _f(res["delay_s"][r]), _f(res["tdr"][r]), _f(res["far"][r]),
+            _d(res["delay_s"][r]), _f(res["tdr"][r]), _f(res["far"][r]),
             classes[int(res["isolated_as"][r])] if ok else "",
             _b(res["isolated"][r]) if ok and faulty else "",
-            _f(res["isolation_delay_s"][r]),
+            _d(res["isolation_delay_s"][r]),
             repr(round((k_off - k_on) * spec.dt, 9)), repr(float(grid.noise[i])),
             _f(res["peak_score"][r]), str(int(i)),
         ])
@@ -748,7 +754,8 @@ def _spec(cfg: SweepConfig, det_meta: dict):
     warmup = cfg.warmup if cfg.warmup is not None else int(trained.get("warmup", 50))
     grace = cfg.grace if cfg.grace is not None else int(trained.get("grace", 50))
     return SweepSpec(n_samples=cfg.samples, dt=cfg.dt, warmup=warmup, grace=grace,
-                     seed=cfg.seed, staircase=cfg.schedules[0].kind == "staircase")
+                     seed=cfg.seed, noise=cfg.noise,
+                     staircase=cfg.schedules[0].kind == "staircase")
 
 
 def _part_paths(out: Path, pid: int):
@@ -840,7 +847,7 @@ def _setup(cfg, out, process_id, wait_timeout_s, verbose):
             if round(on / cfg.dt) < spec.warmup:
                 raise SweepConfigError(f"fault {f.name!r}: onset {on} s lies in the warm-up "
                                        f"({spec.warmup} samples of {cfg.dt} s)")
-    grid = _sweep.make_grid(cfg.faults, cfg.schedules, cfg.seeds, cfg.noise, spec)
+    grid = _sweep.make_grid(cfg.faults, cfg.schedules, cfg.seeds, spec)
     return det, det_info, params, controller, spec, grid, time.perf_counter() - t
 
 
@@ -875,22 +882,28 @@ def main(config_path, out_dir, *, coordinator: str | None = None, num_processes:
         if not coordinator or ":" not in coordinator:
             raise SweepConfigError("--coordinator HOST:PORT is required with --num-processes "
                                    "> 1")
-    cfg = load_config(config_path)
-    from . import reproduce
-
-    out = reproduce._check_out_dir(out_dir)
-    if num_processes > 1 and not merge_only:
-        # Bind the coordinator to exactly the given address (not every interface), and let
-        # the shutdown barrier wait as long as process 0 may wait for the parts.
+        # Before anything else touches JAX (importing mvem_jax creates arrays, which starts
+        # the backend). The coordinator binds exactly the given address (not every
+        # interface); the shutdown barrier waits as long as process 0 may wait for parts.
         jax.distributed.initialize(
             coordinator, num_processes, process_id, coordinator_bind_address=coordinator,
             initialization_timeout=int(max(60, min(wait_timeout_s, 3600))),
             shutdown_timeout_seconds=int(max(300, wait_timeout_s + 60)))
     try:
+        cfg = load_config(config_path)
+        from . import reproduce
+
+        out = reproduce._check_out_dir(out_dir)
         from fdi import _sweep
 
         devices = jax.local_devices()
-        check_memory(cfg.chunk, cfg.samples, len(devices))
+        # every process cuts the grid into the same chunks: pad to a multiple of each
+        # process's device count
+        per_process: dict[int, int] = {}
+        for d in jax.devices():
+            per_process[d.process_index] = per_process.get(d.process_index, 0) + 1
+        multiple = math.lcm(*per_process.values())
+        check_memory(cfg.chunk, cfg.samples, len(devices), multiple=multiple)
         det, det_info, params, controller, spec, grid, setup_s = _setup(
             cfg, out, process_id, wait_timeout_s, verbose)
         fingerprint = _fingerprint(cfg, det_info["sha256"])
@@ -908,7 +921,8 @@ def main(config_path, out_dir, *, coordinator: str | None = None, num_processes:
                      else ""), flush=True)
         run = _sweep.run_sweep(det, params, controller, grid, spec, chunk=cfg.chunk,
                                devices=devices, process_id=process_id,
-                               num_processes=num_processes, progress=verbose)
+                               num_processes=num_processes, progress=verbose,
+                               chunk_multiple=multiple)
         timings = {"setup_s": setup_s, "compile_s": run.compile_s, "run_s": run.run_s,
                    "scenarios_per_s": run.scenarios_per_s,
                    "scenario_samples_per_s": run.scenarios_per_s * cfg.samples,

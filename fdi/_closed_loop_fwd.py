@@ -1,23 +1,23 @@
-"""A forward-mode-friendly copy of the closed loop (for fault signatures and estimation).
+"""The closed loop as a plain `lax.scan`, for fault signatures and fault-size estimation.
 
-Why a loop of its own: `mvem_jax.simulate_closed_loop` integrates each sample with
-`diffrax.diffeqsolve` and Diffrax's default `RecursiveCheckpointAdjoint`, a
-`custom_vjp` that rejects forward-mode autodiff (`jax.jacfwd`, `jax.jvp`), and
-`mvem_jax.Integrator` has no field to choose another adjoint. The fault Jacobians here
-have six (or one or two) columns and hundreds of rows, which is forward mode's case.
+`mvem_jax.simulate_closed_loop` supports forward mode on its fast path (Diffrax's
+`DirectAdjoint`), but the two callers here need what it does not offer:
+- a restart from *any* sample with the full loop state: engine state, the input held
+  before the sample and the PID state (integral, last error). Estimation re-simulates a
+  50-sample window of a 2070-sample record from the replayed state at the window's
+  start, exactly; `simulate_closed_loop(y0=...)` would restart the PID at rest;
+- the faults as the per-sample magnitudes in force, `active` (N, 6), so one compiled
+  program serves every fault, window and magnitude (`fault_activity` makes them);
+- a cheaper compile: forward mode through one `diffeqsolve` per sample compiles about
+  twice as long (12 s against 5 s of CPU for a 6-column `jacfwd`, measured here), and
+  compile time dominates the tests and the quick experiment.
+
 So this module repeats `_closed_loop`'s sampled-data loop line for line (same sensors,
-same PID, same fault semantics) and steps the same `FusedRK4` solver on the same
-`ODETerm(vector_field)` over the same n equal sub-steps in a `lax.scan`, as
-`mvem_jax._fit.rollout` does for the open loop. `tests/test_sensitivity.py` checks it
-against `simulate_closed_loop` to rounding (1e-10 relative).
-
-Two differences of interface, both so that the callers can differentiate w.r.t. what
-they need:
-- the faults come as the per-sample magnitudes in force, `active` (N, 6), not as a
-  `FaultSet` (so an onset can be relaxed to a fraction of a sample, `fault_activity`);
-- the rollout starts from an explicit `LoopCarry` (engine state, input held before the
-  first sample, PID state) and returns the carry at every sample, so a window of a long
-  record can be re-simulated from any sample.
+same PID, same fault semantics, same noise folding) and steps the same `FusedRK4`
+solver on the same `ODETerm(vector_field)` over the same n equal sub-steps in a
+`lax.scan`, as `mvem_jax._fit.rollout` does for the open loop.
+`tests/test_sensitivity.py` checks it against `simulate_closed_loop` (1e-10 relative,
+faults and noise on).
 """
 
 from __future__ import annotations
@@ -53,21 +53,11 @@ class LoopRecord(eqx.Module):
     carry: LoopCarry  # (N,) the carry *before* sample k (so carry[k] restarts at k)
 
 
-def fault_activity(times, magnitude, onset_s, end_s, *, soft_onset: bool = False):
-    """Magnitudes in force at the sample instants, (N, 6).
-
-    Hard (default): f_i where onset_i ≤ t_k < end_i, exactly `FaultSet.active`.
-    `soft_onset=True` relaxes the onset to a linear ramp over the sample before it
-    (weight clip((t_k − onset)/dt + 1, 0, 1), dt the sample spacing), so the rollout is
-    piecewise linear, hence differentiable, in the onset; at an onset on a sample
-    instant it equals the hard rule."""
+def fault_activity(times, magnitude, onset_s, end_s):
+    """Magnitudes in force at the sample instants, (N, 6): f_i where
+    onset_i ≤ t_k < end_i, exactly `FaultSet.active` at every sample."""
     t = jnp.asarray(times)[:, None]
-    if soft_onset:
-        dt = t[1, 0] - t[0, 0]
-        on = jnp.clip((t - onset_s) / dt + 1.0, 0.0, 1.0)
-    else:
-        on = (t >= onset_s).astype(t.dtype)
-    return jnp.where(t < end_s, on * magnitude, 0.0)
+    return jnp.where((t >= onset_s) & (t < end_s), magnitude, 0.0)
 
 
 def initial_carry(params, controller, throttle0, offset0=0.0, active0=None,
@@ -132,3 +122,17 @@ def rollout(params, controller, throttle, offset, active, carry0: LoopCarry, t0,
 
     last, rec = jax.lax.scan(body, carry0, (times, ks, throttle, offset, active))
     return rec, last
+
+
+@eqx.filter_jit
+def simulate_record(params, controller, throttle, offset, active, t0, noise, key, *,
+                    dt: float, integrator: mj.Integrator = mj.Integrator(),
+                    options: mj.ModelOptions = mj.ModelOptions()) -> LoopRecord:
+    """A whole closed-loop record from the default steady start (faults `active` (N, 6),
+    noise level `noise` (an array, 0 = off) with `key`): `simulate_closed_loop` in this
+    module's loop, with the carry before every sample. One compiled form serves every
+    record of the same length (pass `noise` as an array and always a key)."""
+    carry0 = initial_carry(params, controller, throttle[0], offset[0], active[0], options)
+    rec, _ = rollout(params, controller, throttle, offset, active, carry0, t0, dt=dt,
+                     integrator=integrator, options=options, noise=noise, key=key)
+    return rec

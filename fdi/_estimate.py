@@ -14,7 +14,8 @@ forward mode through `_closed_loop_fwd`). The sensors' noise is relative
 (`mj.measure`), so every normalised residual carries about the same σ and the
 Gauss–Newton matrix JᵀJ is a Fisher matrix: the reported covariance is
 σ̂²·(JᵀJ)⁻¹ with σ̂² = ‖r‖²/(m − p) (m residuals, p unknowns), in the physical
-coordinates (magnitude, onset in s).
+coordinate (the magnitude; the solver works on z with f = c + h·tanh z inside the
+bounds).
 
 Where the model starts (`start`):
 - `"replay"` (default): replay the record from its first sample with the healthy
@@ -29,10 +30,13 @@ Where the model starts (`start`):
   needs `fuel_kg_s`, the recorded fuel command. For data that the model does not
   replay (a real engine); the start's noise costs a little accuracy (see the tests).
 
-Onset estimation relaxes the onset to a one-sample linear ramp (`fault_activity`), so
-the loss is piecewise smooth in it; at the solution the onset sits on a sample instant
-(the first faulty sample) and its standard error is the local, one-sided one: read it
-as a rough scale only.
+Onset estimation is a profile over whole samples: the onset is resolved at the sample
+instants (`mj.FaultSet`), so the loss is a staircase in it and a gradient sees nothing
+(a relaxed, sub-sample ramp gets stuck at every sample boundary). Instead the magnitude
+is fitted for each candidate first faulty sample within `lead` samples of the given one
+(one `vmap`ped, compiled solve) over a common span, and the candidate of least cost wins;
+its uncertainty is the half-width of the Δχ² ≤ 1 set of candidates (σ̂²-scaled), at
+least the quantisation dt/√12.
 """
 
 from __future__ import annotations
@@ -48,7 +52,7 @@ from jaxtyping import Array, Float
 
 import mvem_jax as mj
 
-from ._closed_loop_fwd import LoopCarry, fault_activity, initial_carry, rollout
+from ._closed_loop_fwd import LoopCarry, fault_activity, rollout, simulate_record
 
 STARTS = ("replay", "measured")
 SOLVERS = ("levenberg_marquardt", "gauss_newton")
@@ -62,8 +66,9 @@ class FaultEstimate(eqx.Module):
     **Fields:**
     - `fault`: the fault's name (static).
     - `magnitude`, `magnitude_std`: the estimate and its standard error [-].
-    - `onset_s`, `onset_std`: the onset [s] (the given one, std NaN, unless estimated).
-    - `covariance` (p, p): σ̂²·(JᵀJ)⁻¹ over (magnitude[, onset]).
+    - `onset_s`, `onset_std`: the onset [s] (the given one, std NaN, unless estimated;
+      an estimate is (k − ½)·dt for the first faulty sample k, Table 4's convention).
+    - `covariance` (1, 1): σ̂²·(JᵀJ)⁻¹ of the magnitude (given the onset).
     - `sigma`: σ̂, the rms of the normalised residuals (≈ the relative sensor noise).
     - `cost`: ½‖r‖² at the solution; `steps`: solver steps; `success`: solver converged.
     - `y_model` (L, 4): the fitted model's measured outputs over the simulated span.
@@ -97,13 +102,16 @@ class FaultEstimate(eqx.Module):
 # --------------------------------------------------------------------------- checks
 
 
-def _check_fault(fault, decisions, k_on, k_end) -> int:
+def _check_fault(fault, decisions, n, k_on, k_end) -> int:
     if fault not in mj.FAULT_NAMES:
         raise ValueError(f"fault={fault!r} is not a fault the data can isolate; allowed "
                          f"names: {', '.join(mj.FAULT_NAMES)}")
     idx = mj.FAULT_NAMES.index(fault)
     if decisions is not None:
         dec = np.asarray(decisions)
+        if dec.shape != (n,):
+            raise ValueError(f"decisions must have shape ({n},) (one class per sample), got "
+                             f"{dec.shape}")
         hits = int(np.sum(dec[k_on:k_end] == idx + 1))
         if hits == 0:
             seen = sorted({int(d) for d in dec[k_on:k_end]})
@@ -141,13 +149,13 @@ def _sample_of(t, t0, dt) -> int:
 # ------------------------------------------------------------------------ starting state
 
 
-@eqx.filter_jit
 def _replay(params, controller, throttle, offset, t0, dt, integrator, options):
     n = throttle.shape[0]
-    carry0 = initial_carry(params, controller, throttle[0], offset[0], options=options)
     act = jnp.zeros((n, N_FAULTS), throttle.dtype)
-    rec, _ = rollout(params, controller, throttle, offset, act, carry0, t0, dt=dt,
-                     integrator=integrator, options=options)
+    # noise 0 with a dummy key: the same compiled form as a noisy `simulate_record`
+    rec = simulate_record(params, controller, throttle, offset, act, t0,
+                          jnp.zeros((), throttle.dtype), jax.random.key(0), dt=dt,
+                          integrator=integrator, options=options)
     return rec.carry
 
 
@@ -218,17 +226,14 @@ class _Window(eqx.Module):
     lo: jax.Array
     hi: jax.Array
     dt: float = eqx.field(static=True)
-    estimate_onset: bool = eqx.field(static=True)
     integrator: mj.Integrator = eqx.field(static=True)
     options: mj.ModelOptions = eqx.field(static=True)
 
     def model(self, x):
-        """Measured outputs of the model over the span at x = (magnitude[, onset])."""
+        """Measured outputs of the model over the span at x = (magnitude,)."""
         n = self.throttle.shape[0]
         times = self.t_first + self.dt * jnp.arange(n, dtype=self.throttle.dtype)
-        onset = x[1] if self.estimate_onset else self.onset0
-        act = fault_activity(times, self.onehot * x[0], onset, self.end_s,
-                             soft_onset=self.estimate_onset)
+        act = fault_activity(times, self.onehot * x[0], self.onset0, self.end_s)
         rec, _ = rollout(self.params, self.controller, self.throttle, self.offset, act,
                          self.carry0, self.t_first, dt=self.dt, integrator=self.integrator,
                          options=self.options)
@@ -237,12 +242,6 @@ class _Window(eqx.Module):
     def residuals(self, x):
         y = self.model(x)
         return ((y - self.y_meas) * self.norm * self.mask[:, None]).reshape(-1), y
-
-    def jacobian(self, x):
-        """(r, J, y_model) at x by one forward-mode pass (p ≤ 2 columns)."""
-        jac, (r, y) = jax.jacfwd(lambda v: (self.residuals(v)[0], self.residuals(v)),
-                                 has_aux=True)(x)
-        return r, jac, y
 
 
 def _resid_plain(problem: _Window, z):
@@ -263,13 +262,15 @@ def _resid_z_jvp(primals, tangents):
     # differentiated; the data are constants.
     problem, z = primals
     _, t_z = tangents
-    jac, r = jax.jacfwd(lambda v: (_resid_plain(problem, v), _resid_plain(problem, v)),
-                        has_aux=True)(z)
+    def twice(v):
+        r = _resid_plain(problem, v)
+        return r, r
+
+    jac, r = jax.jacfwd(twice, has_aux=True)(z)
     return r, jac @ t_z
 
 
-@eqx.filter_jit
-def _fit(problem: _Window, x0, *, solver, rtol, atol, max_steps):
+def _fit_one(problem: _Window, x0, *, solver, rtol, atol, max_steps):
     if solver == "gauss_newton":
         sol_ = optx.GaussNewton(rtol=rtol, atol=atol)
     else:
@@ -277,9 +278,24 @@ def _fit(problem: _Window, x0, *, solver, rtol, atol, max_steps):
     z0 = _unsquash(x0, problem.lo, problem.hi)
     sol = optx.least_squares(lambda z, p: _resid_z(p, z), sol_, z0, args=problem,
                              options={"jac": "fwd"}, max_steps=max_steps, throw=False)
-    x = _squash(sol.value, problem.lo, problem.hi)
-    r, J, y = problem.jacobian(x)
-    return x, r, J, y, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+    z = sol.value
+    x = _squash(z, problem.lo, problem.hi)
+    # The solver's last accepted linearisation is at z (dense, from `_resid_z_jvp`): reuse
+    # it rather than compile another forward-mode rollout; chain rule to x = squash(z).
+    info = sol.state.f_info
+    dx_dz = 0.5 * (problem.hi - problem.lo) * (1.0 - jnp.tanh(z) ** 2)
+    J = info.jac.as_matrix() / dx_dz[None, :]
+    return x, info.residual, J, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+
+
+_fit = eqx.filter_jit(_fit_one)
+
+
+@eqx.filter_jit
+def _fit_profile(problem: _Window, x0, onsets, **kw):
+    """`_fit_one` for each candidate onset (the data shared), in one vmapped solve."""
+    return jax.vmap(lambda o: _fit_one(eqx.tree_at(lambda w: w.onset0, problem, o), x0,
+                                       **kw))(onsets)
 
 
 def estimate_fault(
@@ -303,7 +319,6 @@ def estimate_fault(
     settle: int = 20,
     start_magnitude: float | None = None,
     bounds: tuple[float, float] = (-_MAG_LIMIT, _MAG_LIMIT),
-    onset_bounds: tuple[float, float] | None = None,
     weights=None,
     min_samples: int = 5,
     solver: str = "levenberg_marquardt",
@@ -326,9 +341,9 @@ def estimate_fault(
     - `fuel_kg_s` (N,): the recorded fuel command (needed for `start="measured"`).
     - `decisions` (N,) int: the detector's isolated class per sample; if given, the
       window must hold at least one sample isolated as `fault`.
-    - `estimate_onset`: also fit the onset (a relaxed, sub-sample onset; the fit then
-      also covers `lead` samples before the given onset). `onset_bounds` [s] default:
-      from the first of those samples to `min_samples` before the end.
+    - `estimate_onset`: also estimate the onset, as the best first faulty sample within
+      `lead` samples of the given one (and at least `min_samples` before the end); the
+      fit then covers the `lead` samples before the given onset too.
     - `start`: `"replay"` or `"measured"` (see the module note); `replay`: a
       precomputed `replay_carries` of the same record; `settle`: samples simulated before
       the fitted span from a measured start.
@@ -375,7 +390,7 @@ def estimate_fault(
         raise ValueError(
             f"the window [{onset_s}, {end_s}) s holds {k_end - k_on} samples of the record "
             f"(t = {t0}..{t_last} s, dt = {dt}); at least min_samples={min_samples} needed")
-    idx = _check_fault(fault, decisions, k_on, k_end)
+    idx = _check_fault(fault, decisions, n, k_on, k_end)
     k_res = k_on - (lead if estimate_onset else 0)
     k_first = k_res - (settle if start == "measured" else 0)
     need = 2 if start == "measured" else 0
@@ -386,13 +401,6 @@ def estimate_fault(
             f"but the onset is sample {k_on}; lower `lead`/`settle` or use a longer record")
     lo, hi, m0 = _bounded_start("magnitude", start_magnitude, bounds,
                                 (-_MAG_LIMIT, _MAG_LIMIT))
-    t_on0 = t0 + k_on * dt  # the first faulty sample's instant: the onset's start value
-    if estimate_onset:
-        ob = onset_bounds or (t0 + k_res * dt, t0 + (k_end - min_samples) * dt)
-        olo, ohi, _ = _bounded_start("onset", t_on0, ob)
-        if olo < t0 + k_res * dt - 1e-9:
-            raise ValueError(f"onset bounds ({olo}, {ohi}) reach before the fitted span, "
-                             f"which starts at {t0 + k_res * dt} s; raise `lead`")
     if weights is None:
         w = np.ones(4)
     else:
@@ -427,30 +435,42 @@ def estimate_fault(
     mask = (np.arange(k_first, k_end) >= k_res).astype(float)
     scale = np.mean(np.abs(y[k_res:k_end]), axis=0)
     norm = jnp.asarray(w / scale, dtype)
-    if estimate_onset:
-        lo_v, hi_v, x0 = (jnp.asarray(v, dtype) for v in ([lo, olo], [hi, ohi], [m0, t_on0]))
-    else:
-        lo_v, hi_v, x0 = (jnp.asarray([v], dtype) for v in (lo, hi, m0))
+    lo_v, hi_v, x0 = (jnp.asarray([v], dtype) for v in (lo, hi, m0))
     onehot = jnp.zeros(N_FAULTS, dtype).at[idx].set(1.0)
     end_eff = jnp.asarray(end_s if math.isfinite(end_s) else np.inf, dtype)
     problem = _Window(params, controller, carry0, thr_j[sl], off[sl], y_j[sl],
                       jnp.asarray(mask, dtype), norm, onehot,
                       jnp.asarray(t0 + k_first * dt, dtype), end_eff,
-                      jnp.asarray(onset_s, dtype), lo_v, hi_v, dt, estimate_onset,
-                      integrator, options)
-    x, r, J, y_mod, ok, steps = _fit(problem, x0, solver=solver, rtol=float(rtol),
-                                     atol=float(atol), max_steps=int(max_steps))
+                      jnp.asarray(onset_s, dtype), lo_v, hi_v, dt, integrator, options)
+    kw = dict(solver=solver, rtol=float(rtol), atol=float(atol), max_steps=int(max_steps))
+    m_res = int(mask.sum()) * 4
+    if estimate_onset:
+        # candidate first faulty samples; duplicates at the clipped ends are harmless
+        ks = np.clip(k_on + np.arange(-lead, lead + 1), k_res, k_end - min_samples)
+        onsets = jnp.asarray(t0 + (ks - 0.5) * dt, dtype)  # Table 4's convention
+        xs, rs, Js, oks, steps_all = _fit_profile(problem, x0, onsets, **kw)
+        costs = 0.5 * np.sum(np.asarray(rs) ** 2, axis=1)
+        b = int(np.argmin(costs))
+        x, r, J, ok, steps = xs[b], rs[b], Js[b], oks[b], steps_all[b]
+        sigma2_b = max(2.0 * costs[b] / max(m_res - 2, 1), np.finfo(float).tiny)
+        inside = ks[2.0 * (costs - costs[b]) / sigma2_b <= 1.0]
+        onset_est = jnp.asarray(onsets[b], dtype)
+        onset_std = jnp.asarray(max(0.5 * (inside.max() - inside.min()) * dt,
+                                    dt / math.sqrt(12.0)), dtype)
+        p = 2
+    else:
+        x, r, J, ok, steps = _fit(problem, x0, **kw)
+        onset_est, onset_std = jnp.asarray(onset_s, dtype), jnp.asarray(jnp.nan, dtype)
+        p = 1
     if not np.any(np.asarray(J)[:, 0] != 0.0):
         raise ValueError(f"fault={fault!r} leaves no trace in the weighted outputs over the "
                          f"window (weights {w.tolist()}): its size cannot be estimated")
-    m_res = int(mask.sum()) * 4
-    p = x.shape[0]
-    JtJ = J.T @ J
+    # the fitted model's outputs, from the residuals where fitted (no extra rollout)
+    y_mod = jnp.where(problem.mask[:, None] > 0,
+                      problem.y_meas + r.reshape(-1, 4) / problem.norm, jnp.nan)
     sigma2 = jnp.sum(r**2) / max(m_res - p, 1)
-    cov = sigma2 * jnp.linalg.pinv(JtJ)
-    std = jnp.sqrt(jnp.diag(cov))
-    nan = jnp.asarray(jnp.nan, dtype)
-    return FaultEstimate(
-        fault, x[0], std[0], x[1] if estimate_onset else jnp.asarray(onset_s, dtype),
-        std[1] if estimate_onset else nan, cov, jnp.sqrt(sigma2), 0.5 * jnp.sum(r**2),
-        steps, ok, y_mod, (k_first, k_res, k_end))
+    # σ̂²(JᵀJ)⁻¹ for the magnitude (given the onset, if that was profiled)
+    cov = sigma2 * jnp.linalg.pinv(J.T @ J)
+    return FaultEstimate(fault, x[0], jnp.sqrt(cov[0, 0]), onset_est, onset_std, cov,
+                         jnp.sqrt(sigma2), 0.5 * jnp.sum(r**2), steps, ok, y_mod,
+                         (k_first, k_res, k_end))

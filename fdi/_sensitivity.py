@@ -66,7 +66,11 @@ def _jacobian(f, x, method: str, step: float):
     """(f(x), ∂f/∂x) with the derivative axis last: forward-mode autodiff or central
     differences (each column f(x ± h e_j), all columns in one vmap)."""
     if method == "ad":
-        jac, val = jax.jacfwd(lambda v: (f(v), f(v)), has_aux=True)(x)
+        def twice(v):  # one trace of f: the value rides along as aux
+            out = f(v)
+            return out, out
+
+        jac, val = jax.jacfwd(twice, has_aux=True)(x)
         return val, jac
     eye = jnp.eye(x.shape[0], dtype=x.dtype) * step
     plus = jax.vmap(lambda e: f(x + e))(eye)
@@ -79,7 +83,7 @@ def _jacobian(f, x, method: str, step: float):
 
 
 def steady_outputs(params: mj.EngineParams, throttle_deg, magnitudes, *, fuel_kg_s=None,
-                   afr=None, options: mj.ModelOptions = mj.ModelOptions()) -> Float[Array, "4"]:
+                   afr=None, options: mj.ModelOptions = mj.ModelOptions()) -> Float[Array, " 4"]:
     """Measured outputs (speed rpm, pressure bar, temperature K, AFR) at the steady state
     with the faults `magnitudes` (6,) permanently in force; the fuel command is given
     (`fuel_kg_s`) or set by a target true AFR (`afr`, an ideal AFR loop)."""
@@ -174,7 +178,8 @@ class TrajectorySignature(eqx.Module):
       (its training ranges if `detector.scaled`); (0, 6) without a detector.
     - `outputs_t` (N, 4, 6), `residuals_t` (N, c, 6): per sample.
     - `y_nominal` (N, 4): measured outputs at the linearisation point;
-      `fuel_nominal` (N,) the fuel command there.
+      `residuals_nominal` (N, c) the residuals and `fuel_nominal` (N,) the fuel command
+      there.
     - `window`: (first, last + 1) sample of the average (static).
     """
 
@@ -183,6 +188,7 @@ class TrajectorySignature(eqx.Module):
     outputs_t: Float[Array, "N 4 6"]
     residuals_t: Float[Array, "N c 6"]
     y_nominal: Float[Array, "N 4"]
+    residuals_nominal: Float[Array, "N c"]
     fuel_nominal: Float[Array, " N"]
     window: tuple[int, int] = eqx.field(static=True)
 
@@ -267,15 +273,15 @@ def signature_matrix_trajectory(
         raise ValueError(f"the averaging window [{onset.min()}, {stop}) s holds no sample")
     if detector is not None and detector.model.n_inputs != 2:
         raise ValueError("the detector's model must take the two inputs (throttle, fuel)")
-    y, fuel_nom, Jy, Jr = _trajectory_core(params, controller, detector, jnp.asarray(thr, dtype),
+    y, r, fuel_nom, Jy, Jr = _trajectory_core(params, controller, detector, jnp.asarray(thr, dtype),
                                     offset, mag, jnp.asarray(onset, dtype),
                                     jnp.asarray(end, dtype), jnp.asarray(t0, dtype), dt,
                                     integrator, options, residual, method, step)
     if relative:
         Jy = Jy / y[:, :, None]
     w = slice(k_on, k_stop)
-    return TrajectorySignature(jnp.mean(Jy[w], 0), jnp.mean(Jr[w], 0), Jy, Jr, y, fuel_nom,
-                               (k_on, k_stop))
+    return TrajectorySignature(jnp.mean(Jy[w], 0), jnp.mean(Jr[w], 0), Jy, Jr, y, r,
+                               fuel_nom, (k_on, k_stop))
 
 
 @eqx.filter_jit
@@ -297,5 +303,5 @@ def _trajectory_core(params, controller, detector, throttle, offset, mag, onset,
             res = d.raw if residual == "raw" else d.filtered
         return rec.y_meas, (res, rec.fuel_kg_s)
 
-    (y, (_, fuel)), (Jy, (Jr, _)) = _jacobian(f, mag, method, step)
-    return y, fuel, Jy, Jr
+    (y, (res, fuel)), (Jy, (Jr, _)) = _jacobian(f, mag, method, step)
+    return y, res, fuel, Jy, Jr

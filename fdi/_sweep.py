@@ -61,6 +61,7 @@ from ._metrics import roc_counts, scenario_metrics
 from ._scenarios import inputs_of, run_scenario
 
 SCHEDULE_KINDS = ("staircase", "ras", "prbs")
+ROLLOUTS = ("batched", "vmap")
 ROC_SCALES: tuple[float, ...] = (0.0, *(10.0 ** (k / 20.0) for k in range(-20, 41)), math.inf)
 """Band scale factors α of the ROC grid: 0, 10^-1 … 10^2 (20 per decade, α = 1 exactly),
 ∞."""
@@ -106,9 +107,16 @@ class SweepSpec:
     warmup: int = 50  # samples not scored at the start
     grace: int = 50  # fault-free samples after a fault not scored as false alarms
     seed: int = 0  # base seed: scenario seed s uses fold_in(key(seed), s)
+    noise: float = 0.002  # relative sensor-noise std (the same for every scenario)
     staircase: bool = False  # every schedule is a staircase (else RAS/PRBS)
     roc_scales: tuple[float, ...] = ROC_SCALES
     integrator: mj.Integrator = mj.Integrator()
+    rollout: str = "batched"  # "batched": simulate_closed_loop_batch; "vmap": run_scenario
+    block_size: int = 128  # batched rollout: scenarios integrated together
+
+    def __post_init__(self):
+        if self.rollout not in ROLLOUTS:
+            raise ValueError(f"rollout must be one of {ROLLOUTS}, got {self.rollout!r}")
 
 
 class ScenarioGrid(eqx.Module):
@@ -141,7 +149,7 @@ class ScenarioGrid(eqx.Module):
 
 
 def make_grid(faults: Sequence[FaultAxis], schedules: Sequence[ScheduleAxis], n_seeds: int,
-              noise: float, spec: SweepSpec) -> ScenarioGrid:
+              spec: SweepSpec) -> ScenarioGrid:
     """The full grid as NumPy arrays, in the order fault entry → magnitude → onset →
     schedule → seed (seed fastest). Onsets and durations are resolved to whole samples
     (round(t / dt)); the window is cut at the end of the run."""
@@ -171,7 +179,7 @@ def make_grid(faults: Sequence[FaultAxis], schedules: Sequence[ScheduleAxis], n_
         fault=i32(cols[0]), magnitude=f64(cols[1]), k_on=i32(cols[2]), k_off=i32(cols[3]),
         seed=i32(cols[4]), schedule_id=i32(cols[5]), low_deg=f64(cols[6]),
         high_deg=f64(cols[7]), hold_min=i32(cols[8]), hold_max=i32(cols[9]),
-        amplitude=f64(cols[10]), noise=np.full(n, float(noise)), valid=np.ones(n, bool))
+        amplitude=f64(cols[10]), noise=np.full(n, float(spec.noise)), valid=np.ones(n, bool))
 
 
 def take(grid: ScenarioGrid, index: np.ndarray) -> ScenarioGrid:
@@ -255,23 +263,74 @@ def _fault_set(sc: ScenarioGrid, dt: float, dtype) -> mj.FaultSet:
                        jnp.where(sel, on, zero), jnp.where(sel, end, jnp.inf))
 
 
+def _key(sc: ScenarioGrid, spec: SweepSpec):
+    """The scenario's key; split as `run_scenario` splits it (schedule, noise)."""
+    return jax.random.split(jax.random.fold_in(jax.random.key(spec.seed), sc.seed))
+
+
+def scenario_inputs(sc: ScenarioGrid, spec: SweepSpec, dtype):
+    """One scenario's throttle (N,), fuel offset (N,), `FaultSet` and noise key, exactly
+    as `run_scenario` draws them (a staircase has no fuel offset)."""
+    k_sched, k_noise = _key(sc, spec)
+    faults = _fault_set(sc, spec.dt, dtype)
+    low, high = sc.low_deg.astype(dtype), sc.high_deg.astype(dtype)
+    if spec.staircase:
+        throttle = _staircase(spec.n_samples, low, high, sc.hold_min, dtype)
+        return throttle, jnp.zeros_like(throttle), faults, k_noise
+    sched = mj.make_schedule("prbs", k_sched, spec.n_samples,
+                             amplitude_kg_s=sc.amplitude.astype(dtype), low_deg=low,
+                             high_deg=high, hold_min_samples=sc.hold_min,
+                             hold_max_samples=sc.hold_max)
+    return sched.throttle_deg, sched.fuel_offset_kg_s, faults, k_noise
+
+
 def simulate_one(params, controller, sc: ScenarioGrid, spec: SweepSpec) -> mj.Trajectory:
-    """The closed-loop rollout of one scenario (as `run_scenario` does it)."""
+    """The closed-loop rollout of one scenario by `run_scenario` (the `"vmap"` rollout
+    and the reference of the batched one)."""
     dtype = jnp.result_type(params.p_a)
     key = jax.random.fold_in(jax.random.key(spec.seed), sc.seed)
     faults = _fault_set(sc, spec.dt, dtype)
     if spec.staircase:
-        _, k_noise = jax.random.split(key)  # same split as `run_scenario`
-        throttle = _staircase(spec.n_samples, sc.low_deg.astype(dtype),
-                              sc.high_deg.astype(dtype), sc.hold_min, dtype)
+        throttle, _, _, k_noise = scenario_inputs(sc, spec, dtype)
         return mj.simulate_closed_loop(params, controller, throttle, dt=spec.dt,
-                                       faults=faults, noise=sc.noise.astype(dtype),
+                                       faults=faults, noise=jnp.asarray(spec.noise, dtype),
                                        key=k_noise, integrator=spec.integrator)
     schedule = dict(low_deg=sc.low_deg.astype(dtype), high_deg=sc.high_deg.astype(dtype),
                     hold_min_samples=sc.hold_min, hold_max_samples=sc.hold_max)
     return run_scenario(params, controller, key, faults, sc.amplitude.astype(dtype),
-                        sc.noise.astype(dtype), n_samples=spec.n_samples, dt=spec.dt,
+                        jnp.asarray(spec.noise, dtype), n_samples=spec.n_samples, dt=spec.dt,
                         schedule=schedule, integrator=spec.integrator)
+
+
+def _per_device(fn, mesh, in_specs):
+    """`fn` on each device's slice of the scenario axis (`shard_map`), or `fn` itself
+    without a mesh."""
+    if mesh is None:
+        return fn
+    P = jax.sharding.PartitionSpec
+    return jax.shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=P("scenario"),
+                         check_vma=False)
+
+
+def simulate_chunk(params, controller, chunk: ScenarioGrid, spec: SweepSpec,
+                   mesh=None) -> mj.Trajectory:
+    """The rollouts of a chunk (leading axis C): `vmap` of `simulate_one`, or the
+    structure-of-arrays `simulate_closed_loop_batch` (same scenarios, same time grid and
+    RK4 steps; equal to rounding), sharded over `mesh` by its `shard_map`."""
+    if spec.rollout == "vmap":
+        return jax.vmap(lambda sc: simulate_one(params, controller, sc, spec))(chunk)
+    from mvem_jax._batched import simulate_closed_loop_batch
+
+    P = jax.sharding.PartitionSpec
+    dtype = jnp.result_type(params.p_a)
+    throttle, offset, faults, k_noise = _per_device(
+        jax.vmap(lambda sc: scenario_inputs(sc, spec, dtype)), mesh, (P("scenario"),))(chunk)
+    # Not inside a shard_map of ours: its steady-state Newton solve does not accept the
+    # per-device shapes there (see `mvem_jax._batched`); it shards its own rollout.
+    return simulate_closed_loop_batch(
+        params, controller, throttle, fuel_offset_kg_s=offset, dt=spec.dt, faults=faults,
+        noise=jnp.asarray(spec.noise, dtype), key=k_noise, integrator=spec.integrator,
+        record="outputs", block_size=spec.block_size, mesh=mesh)
 
 
 def _finite(*xs) -> Bool[Array, ""]:
@@ -335,13 +394,17 @@ def score_one(det: Detector, traj: mj.Trajectory, sc: ScenarioGrid,
 
 
 def sweep_kernel(det: Detector, params, controller, chunk: ScenarioGrid, *,
-                 spec: SweepSpec) -> ScenarioResult:
-    """Simulate, diagnose and score every scenario of `chunk` (vmapped; jit it)."""
+                 spec: SweepSpec, mesh=None) -> ScenarioResult:
+    """Simulate, diagnose and score every scenario of `chunk` (jit it).
 
-    def one(sc):
-        return score_one(det, simulate_one(params, controller, sc, spec), sc, spec)
-
-    return jax.vmap(one)(chunk)
+    With a `mesh`, the schedules and the scoring run per device under `shard_map` (each
+    device its slice; scenarios never communicate). Left to the SPMD partitioner, the
+    `eqx.error_if` checks of the detector (a conditional pinned to one device) pulled the
+    scoring onto one device, and two devices ran slower than one."""
+    P = jax.sharding.PartitionSpec
+    trajs = simulate_chunk(params, controller, chunk, spec, mesh)
+    score = jax.vmap(lambda d, tr, sc: score_one(d, tr, sc, spec), in_axes=(None, 0, 0))
+    return _per_device(score, mesh, (P(), P("scenario"), P("scenario")))(det, trajs, chunk)
 
 
 # ------------------------------------------------------------------------------ the driver
@@ -354,9 +417,12 @@ def local_mesh(devices=None) -> jax.sharding.Mesh:
                              axis_types=(jax.sharding.AxisType.Auto,))
 
 
-def padded_chunk_size(chunk: int, n_devices: int) -> int:
-    """`chunk` rounded up to a multiple of the device count."""
-    return -(-int(chunk) // n_devices) * n_devices
+def padded_chunk_size(chunk: int, n_devices: int, multiple: int = 1) -> int:
+    """`chunk` rounded up to a multiple of the device count (and of `multiple`: in a
+    multi-process run, of every process's device count, so that all processes cut the
+    grid into the same chunks)."""
+    m = math.lcm(int(n_devices), int(multiple))
+    return -(-int(chunk) // m) * m
 
 
 def my_chunks(n_chunks: int, process_id: int = 0, num_processes: int = 1) -> list[int]:
@@ -382,23 +448,33 @@ class SweepRun:
         return len(self.index) / self.run_s if self.run_s > 0 else math.nan
 
 
-class SweepKernel:
-    """`sweep_kernel` compiled once for one chunk shape on one mesh (reuse it)."""
+_COMPILED: dict = {}  # (spec, devices, chunk, shapes of the constants) -> executable
 
-    def __init__(self, det, params, controller, spec: SweepSpec, chunk: int, devices=None):
+
+class SweepKernel:
+    """`sweep_kernel` compiled once for one chunk shape on one mesh; executables are kept
+    per process (a second sweep of the same shapes does not compile again)."""
+
+    def __init__(self, det, params, controller, spec: SweepSpec, chunk: int, devices=None,
+                 multiple: int = 1):
         self.mesh = local_mesh(devices)
         self.n_devices = self.mesh.devices.size
-        self.chunk = padded_chunk_size(chunk, self.n_devices)
+        self.chunk = padded_chunk_size(chunk, self.n_devices, multiple)
         P = jax.sharding.PartitionSpec
         self.sharded = jax.sharding.NamedSharding(self.mesh, P("scenario"))
         rep = jax.sharding.NamedSharding(self.mesh, P())
         self.consts = jax.device_put((det, params, controller), rep)
         self.spec = spec
-        self._fn = jax.jit(functools.partial(sweep_kernel, spec=spec),
-                           in_shardings=(rep, rep, rep, self.sharded),
+        fn = functools.partial(sweep_kernel, spec=spec,
+                               mesh=self.mesh if self.n_devices > 1 else None)
+        self._fn = jax.jit(fn, in_shardings=(rep, rep, rep, self.sharded),
                            out_shardings=self.sharded)
-        self._compiled = None
-        self.compile_s = math.nan
+        leaves, treedef = jax.tree_util.tree_flatten(self.consts)
+        self._key = (spec, tuple(self.mesh.devices.flat), self.chunk, treedef,
+                     tuple((x.shape, str(x.dtype)) for x in leaves))
+        self._compiled = _COMPILED.get(self._key)
+        self.compile_s = 0.0 if self._compiled is not None else math.nan
+        self.cached = self._compiled is not None
 
     def put(self, chunk: ScenarioGrid) -> ScenarioGrid:
         return jax.device_put(chunk, self.sharded)
@@ -408,6 +484,7 @@ class SweepKernel:
             t = time.perf_counter()
             self._compiled = self._fn.lower(*self.consts, self.put(example)).compile()
             self.compile_s = time.perf_counter() - t
+            _COMPILED[self._key] = self._compiled
         return self._compiled
 
     def __call__(self, chunk: ScenarioGrid) -> ScenarioResult:
@@ -416,7 +493,8 @@ class SweepKernel:
 
 def run_sweep(det: Detector, params, controller, grid: ScenarioGrid, spec: SweepSpec, *,
               chunk: int = 1024, devices=None, process_id: int = 0, num_processes: int = 1,
-              progress: bool = True, kernel: SweepKernel | None = None) -> SweepRun:
+              progress: bool = True, kernel: SweepKernel | None = None,
+              chunk_multiple: int = 1) -> SweepRun:
     """Run this process's share of `grid` chunk by chunk.
 
     **Arguments:**
@@ -429,10 +507,13 @@ def run_sweep(det: Detector, params, controller, grid: ScenarioGrid, spec: Sweep
     - `process_id`, `num_processes`: this process's share (chunk i → process i % P).
     - `progress`: a tqdm bar over chunks with scenarios per second.
     - `kernel`: a `SweepKernel` to reuse (else one is built and compiled).
+    - `chunk_multiple`: the chunk is also a multiple of this (multi-process runs: the
+      least common multiple of the processes' device counts).
 
     **Returns:** a `SweepRun`.
     """
-    kern = kernel or SweepKernel(det, params, controller, spec, chunk, devices)
+    kern = kernel or SweepKernel(det, params, controller, spec, chunk, devices,
+                                 chunk_multiple)
     size = kern.chunk
     n_chunks = -(-grid.size // size)
     mine = my_chunks(n_chunks, process_id, num_processes)

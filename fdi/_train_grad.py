@@ -209,6 +209,8 @@ def train_narx_grad(
         trainable,
         (True, True, bool(train_centres), bool(train_widths)),
     )
+    if model.net.linear is not None:  # the linear tail is a weight like W
+        trainable = eqx.tree_at(lambda m: m.net.linear, trainable, True)
     if loss == "multiple_shooting":
         shoot_y0 = _windows(y_s, cfg.starts, cfg.max_lag, 0)
         filter_spec = (trainable, True)

@@ -2,7 +2,7 @@
 
 `simulate_closed_loop` acts on one scenario and a sweep `vmap`s it. This module runs
 the same closed loop (the library's `vector_field`, sensors, feed-forward table, PID and
-`FusedRK4` update, on the same time grid) for a batch laid out for the CPU:
+`FusedRK4` update, with the same number of RK4 steps) for a batch laid out for the CPU:
 
 - **Structure of arrays, one array**: the state is a (7, b) array, one row per
   `EngineState` field. The library's vector field acts on it elementwise (it is
@@ -10,20 +10,23 @@ the same closed loop (the library's `vector_field`, sensors, feed-forward table,
   loops, against ~8 for a pytree of seven (b,) arrays or `vmap`'s default layout.
 - **Cache-sized blocks**: the batch is cut into blocks of `block_size` scenarios and
   the whole rollout of one block runs before the next (`lax.map`), so the RK4 stages of
-  a block stay in L1. On the 2-core Xeon this was worth ~1.5× in float32 (block 128
-  against 1024 scenarios at once); float64 is flat in the block size.
+  a block stay in L1. On the 2-core Xeon this was worth ~1.4× in float32 (block 128
+  against 1024 scenarios at once; 256 was slower again); float64 is flat in it.
 - **No loop machinery per RK4 step**: a `lax.scan` over controller samples and a
   `fori_loop` over the substeps of each sample call `FusedRK4.step` directly
   (`simulate_closed_loop` goes through one `diffeqsolve(StepTo)` per sample, whose
-  bookkeeping is paid per step under `vmap`).
+  bookkeeping is paid per step under `vmap`), with the step h = dt/n a compile-time
+  constant on a local clock (a traced h, or the per-scenario path's grid t_k + i·h,
+  halved the speed).
 - **Several devices**: `mesh` (a 1-D `jax.sharding.Mesh`) runs the blocks of each
   device's share under `shard_map`; scenarios never communicate.
 
 Parameters and the controller are shared by the whole batch (scalars); schedules,
 fuel excitation, faults and noise keys are per scenario. For a batch of different
 engines, `vmap` the per-scenario `simulate_closed_loop` instead. Results agree with
-`vmap(simulate_closed_loop)` on the fast path to rounding (`tests/test_batched.py`),
-and so meet the accuracy contract of mvem.md section 11 against the adaptive path.
+`vmap(simulate_closed_loop)` on the fast path to rounding (1e-11 in float64), and meet
+the accuracy contract of mvem.md section 11 against the adaptive path in float32 and
+float64 (`tests/test_batched.py`).
 """
 
 from __future__ import annotations

@@ -59,8 +59,8 @@ from ._faults import N_FAULTS
 from ._integrate import FusedRK4, Integrator, integrate_sample
 from ._measurement import OUTPUT_NAMES, true_outputs
 from ._params import PARAM_NAMES, EngineParams, replace_params
-from ._state import EngineState, Inputs, ModelOptions
 from ._simulate import simulate
+from ._state import EngineState, Inputs, ModelOptions
 from ._steady import steady_state
 from ._vector_field import vector_field
 
@@ -70,6 +70,7 @@ INPUT_COLUMNS = ("time_s", "throttle_deg", "fuel_kg_s")
 OUTPUT_COLUMNS = ("speed_rpm", "pressure_bar", "temperature_k", "afr")
 REQUIRED_COLUMNS = INPUT_COLUMNS + OUTPUT_COLUMNS
 STATE_NAMES = tuple(f.name for f in dataclasses.fields(EngineState))
+AT_BOUND = 1e-2  # θ distance to a bound that flags an estimate as pressed against it
 DEFAULT_WINDOW = 20  # samples: 2 s at dt = 0.1 s, several speed time constants
 _NAME = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(?:\[\s*(\d+)\s*\])?\s*$")
 
@@ -128,9 +129,11 @@ def _get(params: EngineParams, slot: Slot):
     return v if slot.index is None else v[slot.index]
 
 
-def _values_for(slots, spec, what: str, params: EngineParams) -> np.ndarray:
+def _values_for(slots, spec, what: str, params: EngineParams, strict: bool = True
+                ) -> np.ndarray:
     """Per-slot values from `spec`: None (take `params`), an `EngineParams`, or a mapping
-    keyed by field name (whole field) or label (`x_film[1]`)."""
+    keyed by field name (whole field) or label (`x_film[1]`); with `strict`, a key that
+    is not fitted is an error, else ignored."""
     out = np.array([float(_get(params, s)) for s in slots])
     if spec is None:
         return out
@@ -152,7 +155,7 @@ def _values_for(slots, spec, what: str, params: EngineParams) -> np.ndarray:
                 raise ValueError(f"{what}[{key!r}]: expected {len(idx)} value(s), got {vals}")
             for i, v in zip(idx, vals):
                 out[i] = float(v)
-        else:
+        elif strict:
             raise ValueError(f"{what}: {key!r} is not among the fitted parameters {labels}")
     return out
 
@@ -160,12 +163,18 @@ def _values_for(slots, spec, what: str, params: EngineParams) -> np.ndarray:
 def _with_values(params: EngineParams, slots, values) -> EngineParams:
     """`params` with the fitted slots set to `values` (traceable)."""
     fields: dict[str, Any] = {}
+    concrete = isinstance(values, np.ndarray)  # NumPy in, no tiny eager JAX dispatches
     for slot, v in zip(slots, values):
         if slot.index is None:
             fields[slot.name] = v
         else:
             base = fields.get(slot.name, getattr(params, slot.name))
-            fields[slot.name] = jnp.asarray(base).at[slot.index].set(v)
+            if concrete:
+                base = np.array(base, dtype=float)
+                base[slot.index] = v
+                fields[slot.name] = base
+            else:
+                fields[slot.name] = jnp.asarray(base).at[slot.index].set(v)
     return replace_params(params, **fields)
 
 
@@ -310,6 +319,16 @@ def _squash(z, lo, hi):
     lower = lo0 + jax.nn.softplus(z)
     upper = hi0 - jax.nn.softplus(z)
     return jnp.where(flo & fhi, both, jnp.where(flo, lower, jnp.where(fhi, upper, z)))
+
+
+def _squash_np(z, lo, hi) -> np.ndarray:
+    """`_squash` in NumPy (for the report)."""
+    sig = 1.0 / (1.0 + np.exp(-z))
+    soft = np.logaddexp(0.0, z)
+    flo, fhi = np.isfinite(lo), np.isfinite(hi)
+    with np.errstate(invalid="ignore"):
+        return np.where(flo & fhi, lo + (hi - lo) * sig,
+                        np.where(flo, lo + soft, np.where(fhi, hi - soft, z)))
 
 
 def _unsquash0(lo, hi) -> np.ndarray:
@@ -461,23 +480,32 @@ class FitProblem(eqx.Module):
             outs, _, _ = rollout(params, y0, self.throttle, self.fuel, u_prev,
                                  self.t0, self.dt, self.integrator, self.options)
             return ((outs - self.y_meas) * norm).reshape(-1)
+        r_obs, ends = jax.vmap(self._window, in_axes=(None, 0, *[0] * 8))(
+            theta, s.reshape(self.n_windows, len(STATE_NAMES)), *self._window_data())
+        x0 = self.state_guess + self.state_scale * s.reshape(self.n_windows, -1)
+        r_cont = (ends[:-1] - x0[1:]) / self.state_scale * self.continuity_weight
+        return jnp.concatenate([r_obs.reshape(-1), r_cont.reshape(-1)])
+
+    def _window_data(self):
+        """Per-window arrays (leading axis n_windows) for `_window`."""
         W, nw = self.window, self.n_windows
-        x0 = self.state_guess + self.state_scale * s.reshape(nw, len(STATE_NAMES))
         thr, fuel = self.throttle.reshape(nw, W), self.fuel.reshape(nw, W)
         # the input held before each window's first sample (window 0: its own first)
         prev_thr = jnp.concatenate([thr[:1, 0], thr[:-1, -1]])
         prev_fuel = jnp.concatenate([fuel[:1, 0], fuel[:-1, -1]])
         t_starts = self.t0 + self.dt * W * jnp.arange(nw, dtype=thr.dtype)
+        return (self.state_guess, thr, fuel, prev_thr, prev_fuel, t_starts,
+                self.y_meas.reshape(nw, W, 4), self.mask.reshape(nw, W))
 
-        def one(x, a, f, pa, pf, t):
-            outs, _, y_end = rollout(params, _unstack_state(x), a, f, Inputs(pa, pf), t,
-                                     self.dt, self.integrator, self.options)
-            return outs, _stack_state(y_end)
-
-        outs, ends = jax.vmap(one)(x0, thr, fuel, prev_thr, prev_fuel, t_starts)
-        r_obs = (outs.reshape(-1, 4) - self.y_meas) * norm * self.mask[:, None]
-        r_cont = (ends[:-1] - x0[1:]) / self.state_scale * self.continuity_weight
-        return jnp.concatenate([r_obs.reshape(-1), r_cont.reshape(-1)])
+    def _window(self, theta, s_j, guess_j, thr, fuel, prev_thr, prev_fuel, t, y_meas, mask):
+        """One shooting window: its data residuals (W·4,) and its end state (7,)."""
+        params = self.params_of_theta(theta)
+        x = guess_j + self.state_scale * s_j
+        outs, _, y_end = rollout(params, _unstack_state(x), thr, fuel,
+                                 Inputs(prev_thr, prev_fuel), t, self.dt, self.integrator,
+                                 self.options)
+        r = (outs - y_meas) * (self.weights / self.scale) * mask[:, None]
+        return r.reshape(-1), _stack_state(y_end)
 
     def u0(self):
         z0 = _unsquash0(np.asarray(self.lo), np.asarray(self.hi))
@@ -607,20 +635,72 @@ def _window_guess(problem: FitProblem, d, y_meas) -> tuple[np.ndarray, np.ndarra
 
 
 def _start_params(problem: FitProblem) -> EngineParams:
-    return problem.params_of_theta(jnp.zeros(problem.n_params, problem.start.dtype))
+    return _with_values(problem.base, problem.slots, np.asarray(problem.start))
 
 
 # --------------------------------------------------------------------------- solve
 
 
 def _jacobian_of(f, v, method: str):
-    if method == "accurate":  # diffeqsolve's checkpointed adjoint: reverse mode only
+    """`(f(v), ∂f/∂v)`: forward mode, or reverse on the accurate path (Diffrax's
+    checkpointed adjoint admits reverse mode only)."""
+    if method == "accurate":
         return f(v), jax.jacrev(f)(v)
+
     def twice(w):
         r = f(w)
         return r, r
 
     jac, r = jax.jacfwd(twice, has_aux=True)(v)
+    return r, jac
+
+
+def _block_diag(blocks, offset: int = 0, n_cols: int | None = None):
+    """(nb, r, c) blocks -> (nb·r, n_cols·c) with block j at block column j + offset."""
+    nb, r, c = blocks.shape
+    n_cols = nb if n_cols is None else n_cols
+    place = jnp.eye(nb, n_cols, k=offset, dtype=blocks.dtype)
+    return jnp.einsum("jrc,jk->jrkc", blocks, place).reshape(nb * r, n_cols * c)
+
+
+def _jacobian_theta(problem: FitProblem, theta, s):
+    """Residuals and their Jacobian with respect to (θ, s).
+
+    Multiple shooting: window j's residuals depend on θ and its own start state only,
+    so each window is differentiated with K + 7 tangents (vmapped over windows) and the
+    block-sparse J is assembled, instead of K + 7·n_windows tangents through everything."""
+    K = problem.n_params
+    if problem.loss == "full":
+        return _jacobian_of(lambda th: problem.residuals_theta(th, s), theta,
+                            problem.integrator.method)
+    nw, ns = problem.n_windows, len(STATE_NAMES)
+    S = s.reshape(nw, ns)
+
+    def window(v, *data):
+        return jnp.concatenate(problem._window(v[:K], v[K:], *data))
+
+    def one(s_j, *data):
+        return _jacobian_of(lambda v: window(v, *data), jnp.concatenate([theta, s_j]),
+                            problem.integrator.method)
+
+    rw, jw = jax.vmap(one)(S, *problem._window_data())  # (nw, W·4 + 7), (nw, ., K + 7)
+    n_obs = problem.window * 4
+    r_obs, ends = rw[:, :n_obs], rw[:, n_obs:]
+    j_obs_th, j_obs_s = jw[:, :n_obs, :K], jw[:, :n_obs, K:]
+    j_end_th, j_end_s = jw[:, n_obs:, :K], jw[:, n_obs:, K:]
+    x0 = problem.state_guess + problem.state_scale * S
+    cw = problem.continuity_weight
+    r_cont = (ends[:-1] - x0[1:]) / problem.state_scale * cw
+    r = jnp.concatenate([r_obs.reshape(-1), r_cont.reshape(-1)])
+    # continuity row j: (end_j(θ, s_j) − x_{j+1}(s_{j+1}))/scale·cw; ∂x/∂s = diag(scale)
+    unit = jnp.broadcast_to(jnp.eye(ns, dtype=r.dtype), (nw - 1, ns, ns))
+    j_cont_s = (_block_diag(j_end_s[:-1] / problem.state_scale[:, None], 0, nw)
+                - _block_diag(unit, 1, nw)) * cw
+    j_cont_th = (j_end_th[:-1] / problem.state_scale[:, None]).reshape(-1, K) * cw
+    jac = jnp.concatenate([
+        jnp.concatenate([j_obs_th.reshape(-1, K), _block_diag(j_obs_s)], axis=1),
+        jnp.concatenate([j_cont_th, j_cont_s], axis=1),
+    ])
     return r, jac
 
 
@@ -631,8 +711,8 @@ def _dense_jvp(problem: FitProblem, u):
 
 @_dense_jvp.def_jvp
 def _dense_jvp_rule(primals, tangents):
-    # The JVP as J·du with J materialised by one vectorised forward-mode pass (K + 7·windows
-    # columns). Optimistix's Gauss–Newton/LM linearise the residual and then transpose the
+    # The JVP as J·du with J materialised by vectorised forward mode (`_jacobian_theta`).
+    # Optimistix's Gauss–Newton/LM linearise the residual and then transpose the
     # linearisation for J^T r: with a plain JVP that transposes the whole rollout (a
     # reverse-mode compile as large as a gradient's); with a matrix it is a matmul. Roughly
     # halves the solver's compile time. Only u is differentiated (the data are constants).
@@ -640,16 +720,19 @@ def _dense_jvp_rule(primals, tangents):
     t_problem, t_u = tangents
     if any(t is not None for t in jax.tree.leaves(t_problem)):
         raise NotImplementedError("FitProblem: derivatives with respect to the data")
-    r, jac = _jacobian_of(problem.residuals, u, problem.integrator.method)
-    return r, jac @ t_u
+    t_u = jnp.zeros_like(u) if t_u is None else t_u
+    K = problem.n_params
+    z = u[:K]
+    r, jac = _jacobian_theta(problem, problem.theta(u), u[K:])
+    dtheta_dz = jax.vmap(jax.grad(_squash))(z, problem.lo, problem.hi)  # diagonal
+    return r, jac @ jnp.concatenate([dtheta_dz * t_u[:K], t_u[K:]])
 
 
 @eqx.filter_jit
 def residual_jacobian(problem: FitProblem, theta, s):
     """Residuals and their Jacobian with respect to (θ, s) at one point (the Gauss–Newton
     matrix of the report). Forward mode on the fast path, reverse on the accurate one."""
-    f = lambda v: problem.residuals_theta(v[: problem.n_params], v[problem.n_params:])
-    return _jacobian_of(f, jnp.concatenate([theta, s]), problem.integrator.method)
+    return _jacobian_theta(problem, theta, s)
 
 
 @eqx.filter_jit
@@ -687,7 +770,7 @@ class FitResult:
       the relative standard error per unit of normalised noise (an identifiability
       measure that does not vanish on noise-free data).
     - `correlation` (K, K): of the estimates, from H⁻¹.
-    - `at_bound`: estimates within 1e-6 (in θ) of a bound.
+    - `at_bound`: estimates within 1 % (0.01 in θ) of a bound: the data pull past it.
     - `cost`: ½‖r‖² at the solution; `rms`: sqrt(‖r‖²/m).
     - `success`, `message`, `n_steps`: the solver's outcome.
     - `loss`, `window`, `optimizer`, `n_samples`, `n_residuals`, `dof`.
@@ -814,7 +897,8 @@ def fit_parameters(
     - `bounds`: dict name -> (low, high) in the parameters' units (None: open); the
       start must lie strictly inside.
     - `weights`: per-output weights, (4,) or a dict by `OUTPUT_NAMES` (0 drops one).
-    - `truth`: true values, for `rel_error` (simulated data).
+    - `truth`: true values, for `rel_error` (simulated data); keys not fitted are
+      ignored.
     - `params`: the parameters that are not fitted (default `EngineParams()`).
     - `integrator`, `options`: the model set-up (use the data's own).
     - `continuity_weight`: weight of the multiple-shooting continuity residuals.
@@ -831,7 +915,7 @@ def fit_parameters(
                                integrator=integrator, options=options,
                                continuity_weight=continuity_weight)
     truth_v = None if truth is None else _values_for(problem.slots, truth, "truth",
-                                                     problem.base)
+                                                     problem.base, strict=False)
     jac_mode = "bwd" if integrator.method == "accurate" else "fwd"
     sol = optx.least_squares(problem, solver, problem.u0(), options={"jac": jac_mode},
                              max_steps=max_steps, throw=False)
@@ -840,9 +924,9 @@ def fit_parameters(
 
 def _report(problem: FitProblem, sol, truth_v, opt_name: str) -> FitResult:
     K = problem.n_params
-    u = sol.value
-    theta = problem.theta(u)
-    r, J = residual_jacobian(problem, theta, u[K:])
+    u = np.asarray(sol.value)
+    theta = _squash_np(u[:K], np.asarray(problem.lo), np.asarray(problem.hi))
+    r, J = residual_jacobian(problem, jnp.asarray(theta), jnp.asarray(u[K:]))
     r, J = np.asarray(r), np.asarray(J)
     H = J.T @ J
     if H.shape[0] > K:  # Schur complement: the information left after the window states
@@ -865,17 +949,18 @@ def _report(problem: FitProblem, sol, truth_v, opt_name: str) -> FitResult:
     d = np.sqrt(np.clip(np.diag(cov_unit), 0.0, None))
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov_unit / np.outer(d, d)
-    est = np.asarray(problem.start) * np.exp(np.asarray(theta))
+    est = np.asarray(problem.start) * np.exp(theta)
     rel_se = np.sqrt(sigma2) * d
     lo, hi = np.asarray(problem.lo), np.asarray(problem.hi)
-    th = np.asarray(theta)
-    at_bound = (np.abs(th - lo) < 1e-6) | (np.abs(th - hi) < 1e-6)
+    # the squashing approaches a bound only asymptotically: flag within 1 % of it
+    at_bound = (np.abs(theta - lo) < AT_BOUND) | (np.abs(theta - hi) < AT_BOUND)
     ok = sol.result == optx.RESULTS.successful
     message = "converged" if bool(ok) else optx.RESULTS[sol.result]
     return FitResult(
         names=problem.labels, start=np.asarray(problem.start), estimate=est,
         truth=truth_v, rel_error=None if truth_v is None else est / truth_v - 1.0,
-        params=problem.params_of_theta(theta), theta=th, hessian=H_red, eigenvalues=eig,
+        params=_with_values(problem.base, problem.slots, est), theta=theta, hessian=H_red,
+        eigenvalues=eig,
         condition_number=cond, sigma2=sigma2, std_error=rel_se * np.abs(est),
         rel_std_error=rel_se, rel_se_unit_noise=d, correlation=corr, at_bound=at_bound,
         cost=0.5 * ssr, rms=math.sqrt(ssr / m), success=bool(ok and np.all(np.isfinite(r))),

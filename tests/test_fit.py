@@ -70,24 +70,6 @@ def test_full_loss_recovers_planted_parameters(record):
     assert float(res.params.x_film[0]) == 0.1  # the other element is untouched
 
 
-def test_jacobian_matches_finite_differences(record):
-    """∇(½‖r‖²) = J^T r from forward mode (through the rollout and the steady start by
-    the implicit function theorem) against central differences, float64; and at the
-    truth the residual vanishes, i.e. the fit's rollout is `simulate`."""
-    problem = make_fit_problem(record, NAMES, start=START, loss="full",
-                               params=NOMINAL, integrator=INTEGRATOR)
-    theta = jnp.array([-0.12, 0.2, -0.1, 0.17])  # near the truth, not at it
-    r, jac = residual_jacobian(problem, theta, jnp.zeros(0))
-    grad = np.asarray(jac.T @ r)
-    loss = lambda th: 0.5 * float(jnp.sum(_residuals(problem, th) ** 2))
-    h = 1e-5
-    fd = np.array([(loss(theta.at[i].add(h)) - loss(theta.at[i].add(-h))) / (2 * h)
-                   for i in range(theta.size)])
-    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-12 * np.max(np.abs(fd)))
-    at_truth = jnp.log(jnp.array([TRUTH[n] / START[n] for n in NAMES]))
-    assert float(jnp.max(jnp.abs(_residuals(problem, at_truth)))) < 1e-9
-
-
 def test_fit_command_round_trip(record, tmp_path):
     """`mvem-fdi fit` on a CSV written by `write_dataset`, multiple shooting."""
     data = mj.write_dataset(tmp_path / "record.csv", record)
@@ -108,6 +90,49 @@ def test_fit_command_round_trip(record, tmp_path):
         assert p["std_error"] is not None and p["std_error"] >= 0.0
     assert got["condition_number"] > 1.0
     assert not list(tmp_path.glob("*.tmp"))  # written atomically
+
+
+def _fd_jacobian(f, u, h):
+    cols = [(f(u.at[i].add(h)) - f(u.at[i].add(-h))) / (2 * h) for i in range(u.size)]
+    return np.stack([np.asarray(c) for c in cols], axis=1)
+
+
+def test_jacobian_matches_finite_differences(record):
+    """Full loss: ∇(½‖r‖²) = J^T r by forward mode (through the rollout and the steady
+    start by the implicit function theorem) against central differences, float64; at the
+    truth the residual vanishes, i.e. the fit's rollout is `simulate`. Multiple shooting:
+    the block-assembled J, every column, against central differences. (Same shapes as
+    the fits above, so `residual_jacobian` is compiled already.)"""
+    problem = make_fit_problem(record, NAMES, start=START, loss="full",
+                               params=NOMINAL, integrator=INTEGRATOR)
+    theta = jnp.array([-0.12, 0.2, -0.1, 0.17])  # near the truth, not at it
+    r, jac = residual_jacobian(problem, theta, jnp.zeros(0))
+    grad = np.asarray(jac.T @ r)
+    loss = lambda th: 0.5 * float(jnp.sum(_residuals(problem, th) ** 2))
+    h = 1e-5
+    fd = np.array([(loss(theta.at[i].add(h)) - loss(theta.at[i].add(-h))) / (2 * h)
+                   for i in range(theta.size)])
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-12 * np.max(np.abs(fd)))
+    at_truth = jnp.log(jnp.array([TRUTH[n] / START[n] for n in NAMES]))
+    assert float(jnp.max(jnp.abs(_residuals(problem, at_truth)))) < 1e-9
+
+    problem = make_fit_problem(record, NAMES, start=START, loss="multiple_shooting",
+                               window=20, integrator=INTEGRATOR)
+    n_s = problem.n_windows * 7
+    u = jnp.concatenate([theta, 0.01 * jnp.sin(jnp.arange(n_s, dtype=theta.dtype))])
+    r, jac = residual_jacobian(problem, u[:4], u[4:])
+    fd = _fd_jacobian(lambda v: _residuals(problem, v), u, 1e-6)
+    np.testing.assert_allclose(np.asarray(r), np.asarray(_residuals(problem, u)), atol=1e-13)
+    np.testing.assert_allclose(np.asarray(jac), fd, rtol=0, atol=1e-6 * np.max(np.abs(fd)))
+
+
+def test_bounds_are_respected(record):
+    """A bound below the truth: the estimate stays inside it and is flagged."""
+    res = fit_parameters(record, NAMES, start=START, truth=TRUTH, loss="full",
+                         bounds={"k_b": (0.3, 0.47)}, integrator=INTEGRATOR)
+    k_b = res.estimate[NAMES.index("k_b")]
+    assert 0.3 < k_b < 0.47 and k_b == pytest.approx(0.47, rel=1e-2)
+    assert res.at_bound[NAMES.index("k_b")] and not res.at_bound[0]
 
 
 # --------------------------------------------------------------------------- bad input

@@ -292,3 +292,100 @@ def test_bad_inputs(model, data):
         predict_dependent(model, u, y[:-1])
     with pytest.raises(ValueError, match="same number of samples"):
         fit_narx_rls(u, y[:-1], key=key)
+
+
+# ---------------------------------------------------------------------------------------
+# the optional linear tail
+# ---------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tail_model(data):
+    (u, y), _ = data
+    return fit_narx_rls(u, y, hidden=15, mu=1.0, width_scale=4.0, key=jax.random.key(0),
+                        linear=True)
+
+
+def test_linear_tail_default_off(model):
+    assert model.net.linear is None
+
+
+def test_linear_tail_rls_matches_lstsq(tail_model, data):
+    """RLS with μ = 1 solves one linear problem for W, A and b on [φ; x; 1]: batch least
+    squares with RLS's prior, min ‖Φθ − T‖² + ‖θ − w0‖²/P0 (P0 = 1e8, w0 = 1e-6: the
+    defaults), and close to plain least squares (the prior matters a little here because
+    wide units make φ, x and 1 nearly collinear)."""
+    (u, y), _ = data
+    m = tail_model
+    assert m.net.linear.shape == (2, m.net.n_inputs)
+    x, t = build_regressors("paper_text", m.u_scaler.transform(u), m.y_scaler.transform(y))
+    phi = np.asarray(jax.vmap(lambda r: m.net.features(r, with_bias=True))(x))
+    assert phi.shape[1] == 15 + m.net.n_inputs + 1
+    t = np.asarray(t)
+    n = phi.shape[1]
+    reg = np.sqrt(1e-8)  # 1/sqrt(P0)
+    theta, *_ = np.linalg.lstsq(np.vstack([phi, reg * np.eye(n)]),
+                                np.vstack([t, reg * np.full((n, t.shape[1]), 1e-6)]), rcond=None)
+    np.testing.assert_allclose(jax.vmap(m.net)(x), phi @ theta, atol=1e-8)
+    plain, *_ = np.linalg.lstsq(phi, t, rcond=None)
+    np.testing.assert_allclose(jax.vmap(m.net)(x), phi @ plain, atol=1e-4)
+    # the network's own parameters reproduce [W, A, b] · [φ; x; 1]
+    w = np.concatenate([m.net.weights, m.net.linear, m.net.bias[:, None]], axis=1)
+    np.testing.assert_allclose(jax.vmap(m.net)(x), phi @ w.T, rtol=1e-12, atol=1e-12)
+
+
+def test_linear_tail_free_run_reference(tail_model, data):
+    _, (u, y) = data
+    m = tail_model
+    c, a = np.asarray(m.net.centres), np.asarray(m.net.linear)
+    s, w, b = float(m.net.widths), np.asarray(m.net.weights), np.asarray(m.net.bias)
+    uz = np.asarray(m.u_scaler.transform(u))
+    yl, ys = np.asarray(m.y_scaler.lo), np.asarray(m.y_scaler.span)
+    yz = list((y[:2] - yl) / ys)
+    for k in range(2, u.shape[0]):
+        x = np.concatenate([uz[k - 1], yz[k - 1], yz[k - 2]])
+        yz.append(w @ np.exp(-((x[None] - c) ** 2).sum(-1) / s**2) + a @ x + b)
+    np.testing.assert_allclose(predict_independent(m, u, y), np.array(yz) * ys + yl,
+                               rtol=1e-12, atol=1e-12)
+
+
+def test_linear_tail_helps_a_near_linear_system(model, tail_model, data):
+    """The test system is mostly linear in its lags: the tail cuts the free-run error."""
+    _, (u, y) = data
+    plain = scaled_mae(model, y, predict_independent(model, u, y))
+    tail = scaled_mae(tail_model, y, predict_independent(tail_model, u, y))
+    print(f"free-run MAE without tail {plain}, with tail {tail}")
+    assert np.all(tail < plain)
+
+
+def test_linear_tail_grad_and_init(tail_model, data):
+    (u, y), _ = data
+    g = eqx.filter_grad(lambda m: fdi.simulation_loss(m, u, y, loss="truncated", window=50))(
+        tail_model)
+    assert np.all(np.isfinite(g.net.linear)) and np.any(g.net.linear != 0)
+    m0 = fdi.init_narx(u, y, 15, key=jax.random.key(2), linear=True)
+    assert m0.net.linear.shape == (2, m0.net.n_inputs)
+    np.testing.assert_array_equal(m0.net.linear, 0.0)
+    assert fdi.init_narx(u, y, 15, key=jax.random.key(2)).net.linear is None
+    with pytest.raises(ValueError, match=r"hidden \+ regressors \+ 1"):
+        fit_narx_rls(u[:16], y[:16], hidden=10, key=jax.random.key(0), linear=True)
+
+
+def test_linear_tail_save_load(tail_model, model, tmp_path):
+    import json
+
+    p = fdi.save_model(tmp_path / "tail.eqx", tail_model, {"linear": True})
+    back, hyper = fdi.load_model(p)
+    assert hyper == {"linear": True}
+    for x, z in zip(jax.tree_util.tree_leaves(tail_model), jax.tree_util.tree_leaves(back)):
+        np.testing.assert_array_equal(x, z)
+        assert x.dtype == z.dtype
+    # a side-car written before the tail existed (no "linear" key) loads as no tail
+    p = fdi.save_model(tmp_path / "plain.eqx", model)
+    side = tmp_path / "plain.eqx.json"
+    meta = json.loads(side.read_text())
+    assert meta["structure"].pop("linear") is False
+    side.write_text(json.dumps(meta))
+    back, _ = fdi.load_model(p)
+    assert back.net.linear is None
+    np.testing.assert_array_equal(back.net.weights, model.net.weights)

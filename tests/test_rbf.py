@@ -125,3 +125,71 @@ def test_rbf_from_centres():
     assert net.weights.shape == (3, 4) and net.bias.shape == (3,)
     assert (net.n_hidden, net.n_inputs, net.n_outputs) == (4, 2, 3)
     np.testing.assert_array_equal(net(jnp.ones(2)), np.zeros(3))
+
+
+# ---------------------------------------------------------------------------------------
+# the optional linear tail y = W φ + A x + b
+# ---------------------------------------------------------------------------------------
+
+
+def test_linear_tail_default_off():
+    net = RBFNetwork(np.zeros((3, 2)), 1.0, np.zeros((1, 3)), np.zeros(1))
+    assert net.linear is None and net.n_features == 3
+    assert net.features(jnp.zeros(2), with_bias=True).shape == (4,)
+    assert rbf_from_centres(np.zeros((3, 2)), 1.0, 2).linear is None
+    tail = rbf_from_centres(np.ones((3, 2)), 1.0, 2, linear=True)
+    assert tail.linear.shape == (2, 2) and tail.n_features == 5
+    np.testing.assert_array_equal(tail.linear, np.zeros((2, 2)))
+
+
+def test_linear_tail_hand_computation():
+    # centres 0 and 1, σ = 1, x = 0.5: φ = (e^−¼, e^−¼); y = W φ + A x + b.
+    net = RBFNetwork([[0.0], [1.0]], 1.0, [[1.0, 2.0]], [0.5], [[4.0]])
+    x = jnp.array([0.5])
+    np.testing.assert_allclose(net(x), [3 * np.exp(-0.25) + 4 * 0.5 + 0.5], rtol=0, atol=1e-15)
+    e = np.exp(-0.25)
+    np.testing.assert_allclose(net.features(x), [e, e, 0.5], atol=1e-15)
+    np.testing.assert_allclose(net.features(x, with_bias=True), [e, e, 0.5, 1.0], atol=1e-15)
+
+
+def test_linear_tail_matches_numpy_and_features():
+    """The output is [W, A, b] · features(x, with_bias=True): what RLS fits."""
+    rng = np.random.default_rng(3)
+    base, _ = _random_net(rng, per_unit=True)
+    a = rng.normal(size=(2, 3))
+    net = eqx.tree_at(lambda n: n.linear, base, a, is_leaf=lambda v: v is None)
+    theta = np.concatenate([np.asarray(net.weights), a, np.asarray(net.bias)[:, None]], axis=1)
+    for _ in range(5):
+        x = rng.normal(size=3)
+        y_rbf, _ = _numpy_rbf(x, np.asarray(net.centres), np.asarray(net.widths),
+                              np.asarray(net.weights), np.asarray(net.bias))
+        np.testing.assert_allclose(net(x), y_rbf + a @ x, rtol=1e-13, atol=1e-14)
+        np.testing.assert_allclose(theta @ net.features(x, with_bias=True), net(x), rtol=1e-13,
+                                   atol=1e-14)
+
+
+def test_linear_tail_jit_vmap_grad():
+    rng = np.random.default_rng(4)
+    net = RBFNetwork(rng.normal(size=(5, 3)), 1.2, rng.normal(size=(2, 5)), rng.normal(size=2),
+                     rng.normal(size=(2, 3)))
+    xs = jnp.asarray(rng.normal(size=(7, 3)))
+    plain = jnp.stack([net(x) for x in xs])
+    np.testing.assert_allclose(eqx.filter_jit(jax.vmap(lambda x: net(x)))(xs), plain, rtol=1e-14)
+    # d(Σ y)/dA = 1 xᵀ per output; the Jacobian wrt x gains A
+    x = xs[0]
+    g = eqx.filter_grad(lambda n: jnp.sum(n(x)))(net)
+    np.testing.assert_allclose(g.linear, np.ones((2, 1)) * np.asarray(x)[None], rtol=1e-14)
+    no_tail = eqx.tree_at(lambda n: n.linear, net, None)
+    np.testing.assert_allclose(jax.jacobian(net)(x), jax.jacobian(no_tail)(x) + net.linear,
+                               rtol=1e-12, atol=1e-14)
+    # new tail values do not recompile
+    f = eqx.filter_jit(eqx.debug.assert_max_traces(lambda n, x: n(x), max_traces=1))
+    f(net, x)
+    f(eqx.tree_at(lambda n: n.linear, net, 2 * net.linear), x)
+
+
+def test_linear_tail_bad_shape():
+    with pytest.raises(ValueError, match="linear"):
+        RBFNetwork(np.zeros((3, 2)), 1.0, np.zeros((1, 3)), np.zeros(1), np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="linear"):
+        RBFNetwork(np.zeros((3, 2)), 1.0, np.zeros((1, 3)), np.zeros(1), np.zeros((2, 2)))

@@ -46,7 +46,7 @@ def test_metrics_json_has_the_documented_keys(run):
     assert model["method"] == "rls" and model["hidden"] == 15
     assert set(model["mae_scaled"]) == {"speed", "pressure", "temperature", "afr"}
     # a stated MAE the RLS model reaches (noise-free held-out data, free run)
-    assert all(0 < v < 0.05 for v in model["mae_scaled"].values())
+    assert all(v is not None and 0 < v < 0.02 for v in model["mae_scaled"].values())
     det = on_disk["detection"]
     assert 0.0 <= det["false_alarm_rate"] <= 0.01
     for name in FAULTS:

@@ -1,0 +1,749 @@
+"""`mvem-fdi bench [--quick] --out FILE.json`: the benchmark suite (issue 6).
+
+Measures, in one run on one machine:
+
+- **rollout**: closed-loop rollout throughput (scenario-samples per second, and RK4
+  steps per second) of the sweep kernel `mvem_jax._batched.simulate_closed_loop_batch`
+  at batch 1, 64, 1024, 8192 × 2070 samples of 0.1 s, float32 and float64, on one
+  device and on two host devices (a subprocess with
+  `XLA_FLAGS=--xla_force_host_platform_device_count=2`, the batch sharded with
+  `shard_map` over a 1-D mesh); plus `jit(vmap(simulate_closed_loop))` (the library's
+  per-scenario fast path) at batch 1024 for comparison. Lowering, compilation, the
+  first run and the steady state are timed separately (`lower`/`compile`,
+  `block_until_ready`, best and median of the repeats). JAX's persistent compilation
+  cache is off, so compile times are real.
+- **baselines**, measured in the same run on the same scenarios: SciPy `solve_ivp`, one
+  call per 0.1-s sample as users write it (RK45 and LSODA, rtol 1e-6), on a few
+  scenarios and extrapolated; a NumPy RK4 vectorised over scenarios with a Python loop
+  over time and the same number of RK4 steps as the JAX path, on a few samples and
+  extrapolated (`experiments/_numpy_mvem.py`, a NumPy transcription of the model).
+- **accuracy**: the kernel (float32 and float64) against the adaptive Diffrax path
+  (`mj.ACCURATE`), max relative error per output over every sample; SciPy likewise.
+- **rls**: `fdi.fit_rls` at 15/50/250 hidden units over 2070 samples (float64).
+- **grad_epoch**: one gradient step through a 2070-sample rollout against one forward
+  rollout: the closed-loop MVEM (d loss / d K_p through `simulate_closed_loop`) and the
+  NARX free-run simulation loss (`fdi.simulation_loss`).
+- **machine**, **versions**, **peak_memory** (`getrusage` max RSS), the load average
+  before and after (timings on a shared machine are only as good as its idleness).
+
+Writes FILE.json, FILE.md (tables) and FILE.png (throughput vs batch size).
+Run: `python -m experiments.bench [--quick] --out results/bench/bench.json`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+BATCHES = (1, 64, 1024, 8192)
+N_SAMPLES = 2070
+DTYPES = ("float32", "float64")
+DEVICES = (1, 2)
+VMAP_BATCHES = (1024,)
+TARGETS = {"float32": 1e6, "float64": 4e5}  # samples/s at batch 1024, both cores
+RLS_UNITS = (15, 50, 250)
+DT = 0.1
+
+
+# --------------------------------------------------------------------------- set-up
+
+
+def _jax_setup():
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # float64 rows; float32 rows cast explicitly
+    jax.config.update("jax_enable_compilation_cache", False)  # honest compile times
+    return jax
+
+
+def _scenarios(n_batch: int, n_samples: int, seed: int, dtype):
+    """Seeded sweep-like scenarios: PRBS-excited RAS schedules, one fault each (kind and
+    signed magnitude at random, active from 20 % to 60 % of the run)."""
+    jax = _jax_setup()
+    import jax.numpy as jnp
+
+    import mvem_jax as mj
+
+    sched = jax.vmap(lambda k: mj.make_schedule("prbs", k, n_samples))(
+        jax.random.split(jax.random.key(seed), n_batch))
+    rng = np.random.default_rng(seed)
+    n_kinds = len(mj.FAULT_NAMES)
+    kind = rng.integers(0, n_kinds, n_batch)
+    mag = np.zeros((n_batch, n_kinds))
+    mag[np.arange(n_batch), kind] = rng.uniform(0.05, 0.15, n_batch) * rng.choice([-1, 1],
+                                                                                  n_batch)
+    t_end = n_samples * DT
+    faults = mj.FaultSet(jnp.asarray(mag, dtype),
+                         jnp.full((n_batch, n_kinds), 0.2 * t_end, dtype),
+                         jnp.full((n_batch, n_kinds), 0.6 * t_end, dtype))
+    return (jnp.asarray(sched.throttle_deg, dtype), jnp.asarray(sched.fuel_offset_kg_s, dtype),
+            faults)
+
+
+_CONTROLLER = []
+
+
+def _model(dtype):
+    """Parameters and the calibrated controller (calibrated once in float64, then cast)."""
+    jax = _jax_setup()
+    import jax.numpy as jnp
+
+    import mvem_jax as mj
+
+    P = mj.EngineParams()
+    if not _CONTROLLER:
+        _CONTROLLER.append(mj.default_controller(P))
+    C = _CONTROLLER[0]
+    cast = lambda t: jax.tree.map(
+        lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, t)
+    return cast(P), cast(C)
+
+
+def _time(fn, args, repeats: int):
+    """(lower_s, compile_s, first_run_s, [run_s...], compiled) with block_until_ready."""
+    jax = _jax_setup()
+    t0 = time.perf_counter()
+    lowered = jax.jit(fn).lower(*args)
+    t1 = time.perf_counter()
+    compiled = lowered.compile()
+    t2 = time.perf_counter()
+    out = jax.block_until_ready(compiled(*args))
+    t3 = time.perf_counter()
+    runs = []
+    for _ in range(repeats):
+        s = time.perf_counter()
+        out = jax.block_until_ready(compiled(*args))
+        runs.append(time.perf_counter() - s)
+    return t1 - t0, t2 - t1, t3 - t2, runs, out
+
+
+# --------------------------------------------------------------------------- rollout
+
+
+def rollout_rows(batches, dtypes, n_samples, repeats, devices: int, seed: int,
+                 vmap_batches=()) -> list[dict]:
+    """Throughput rows on `devices` local devices (must exist in this process)."""
+    jax = _jax_setup()
+    import jax.numpy as jnp
+
+    import mvem_jax as mj
+    from mvem_jax._batched import DEFAULT_BLOCK_SIZE, simulate_closed_loop_batch
+
+    if jax.device_count() < devices:
+        raise RuntimeError(f"{devices} devices requested, {jax.device_count()} present")
+    mesh = None
+    if devices > 1:
+        mesh = jax.make_mesh((devices,), ("batch",),
+                             axis_types=(jax.sharding.AxisType.Auto,),
+                             devices=jax.devices()[:devices])
+    n_sub = mj.Integrator().substeps(DT)
+    rows = []
+    for dtype_name in dtypes:
+        dtype = jnp.dtype(dtype_name)
+        P, C = _model(dtype)
+        for impl in ("batched_soa", "vmap_simulate_closed_loop"):
+            for b in (batches if impl == "batched_soa" else vmap_batches):
+                th, off, faults = _scenarios(b, n_samples, seed, dtype)
+                if impl == "batched_soa":
+                    def fn(th, off, faults):
+                        tr = simulate_closed_loop_batch(P, C, th, fuel_offset_kg_s=off,
+                                                        faults=faults, dt=DT, mesh=mesh)
+                        return tr.y_meas, tr.y_true, tr.fuel_kg_s, tr.ok
+                    args = (th, off, faults)
+                else:
+                    def one(th, off, faults):
+                        tr = mj.simulate_closed_loop(P, C, th, fuel_offset_kg_s=off,
+                                                     faults=faults, dt=DT)
+                        return tr.y_meas, tr.y_true, tr.fuel_kg_s, tr.ok
+                    fn = jax.vmap(one)
+                    args = (th, off, faults)
+                    if mesh is not None:  # plain jit sharding (performance.md)
+                        if b % devices:
+                            continue
+                        sh = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(
+                            "batch"))
+                        args = jax.device_put(args, sh)
+                reps = repeats if b * n_samples <= 1024 * 2070 else max(3, repeats - 2)
+                lower_s, compile_s, first_s, runs, out = _time(fn, args, reps)
+                best, med = min(runs), float(np.median(runs))
+                ok = np.asarray(out[3])
+                rows.append({
+                    "implementation": impl, "batch": b, "dtype": dtype_name,
+                    "devices": devices, "samples": n_samples, "rk4_steps_per_sample": n_sub,
+                    "samples_per_s": b * n_samples / best,
+                    "samples_per_s_median": b * n_samples / med,
+                    "solver_steps_per_s": b * n_samples * n_sub / best,
+                    "lower_s": lower_s, "compile_s": compile_s, "first_run_s": first_s,
+                    "run_s": best, "run_median_s": med, "repeats": len(runs),
+                    "block_size": DEFAULT_BLOCK_SIZE if impl == "batched_soa" else None,
+                    "platform": jax.devices()[0].platform,
+                    "ok_fraction": float(ok.mean()),
+                })
+                print(f"  {impl:26s} {dtype_name} B={b:5d} dev={devices}: "
+                      f"{rows[-1]['samples_per_s']:.3e} samples/s, compile {compile_s:.1f} s",
+                      flush=True)
+                del out, args
+    return rows
+
+
+def _rollout_subprocess(cfg: dict, devices: int) -> tuple[list[dict], dict]:
+    """Run `rollout_rows` in a fresh process with `devices` host devices."""
+    env = dict(os.environ)
+    flags = [f for f in env.get("XLA_FLAGS", "").split()
+             if not f.startswith("--xla_force_host_platform_device_count")]
+    env["XLA_FLAGS"] = " ".join(flags + [f"--xla_force_host_platform_device_count={devices}"])
+    env["JAX_PLATFORMS"] = "cpu"  # host devices
+    env["MVEM_FDI_CACHE"] = "off"
+    root = str(Path(__file__).resolve().parents[1])
+    env["PYTHONPATH"] = os.pathsep.join([root, env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    cmd = [sys.executable, "-m", "experiments.bench", "--_worker", json.dumps(
+        {**cfg, "devices": devices})]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=root)
+    if proc.returncode != 0:
+        raise RuntimeError(f"bench worker ({devices} devices) failed:\n{proc.stderr[-4000:]}")
+    for line in proc.stdout.splitlines()[::-1]:
+        if line.startswith("BENCH_WORKER_JSON "):
+            res = json.loads(line[len("BENCH_WORKER_JSON "):])
+            return res["rows"], res["peak_memory"]
+    raise RuntimeError(f"bench worker printed no result:\n{proc.stdout[-2000:]}")
+
+
+def _worker(cfg: dict) -> None:
+    rows = rollout_rows(cfg["batches"], cfg["dtypes"], cfg["samples"], cfg["repeats"],
+                        cfg["devices"], cfg["seed"], cfg.get("vmap_batches", ()))
+    print("BENCH_WORKER_JSON " + json.dumps({"rows": rows, "peak_memory": _peak_memory()}),
+          flush=True)
+
+
+# --------------------------------------------------------------------------- baselines
+
+
+def baselines(n_scipy_scenarios, n_scipy_samples, numpy_batch, numpy_samples, seed,
+              reference_batch=1024, reference_samples=N_SAMPLES) -> tuple[dict, object]:
+    """SciPy per-sample and NumPy fixed-step RK4 on the same model and scenarios (healthy
+    engine, PRBS-excited RAS schedules). Also returns the JAX float64 rollout of those
+    scenarios (the accuracy check reuses it)."""
+    jax = _jax_setup()
+    import mvem_jax as mj
+    from mvem_jax._batched import simulate_closed_loop_batch
+
+    from . import _numpy_mvem as nm
+
+    P, C = _model(np.float64)
+    n_sub = mj.Integrator().substeps(DT)
+    n = max(n_scipy_samples, numpy_samples)
+    b = max(n_scipy_scenarios, numpy_batch)
+    th, off, _ = _scenarios(b, n, seed, np.float64)
+    # Healthy engine (the NumPy model has no faults); the JAX run gives the initial
+    # steady states and the outputs to compare with.
+    tr = simulate_closed_loop_batch(P, C, th, fuel_offset_kg_s=off, dt=DT, record="full")
+    y0 = np.stack([np.asarray(leaf[:, 0]) for leaf in jax.tree.leaves(tr.state)])
+    ref = np.asarray(tr.y_meas)
+    table = (np.asarray(C.table.angles_deg), np.asarray(C.table.fuel_kg_s))
+    jax_run = (th, off, tr)
+    th, off = np.asarray(th), np.asarray(off)
+    gains = tuple(float(getattr(C.gains, g)) for g in ("kp", "ti", "td"))
+
+    out = {"scipy_per_sample": {}, "numpy_fixed_step": {}}
+    runs = {}
+    for method in ("RK45", "LSODA"):
+        t0 = time.perf_counter()
+        nfev, err = 0, 0.0
+        for s in range(n_scipy_scenarios):
+            ym, _, nf = nm.closed_loop_scipy(th[s, :n_scipy_samples], off[s, :n_scipy_samples],
+                                             y0[:, s], table, dt=DT, method=method,
+                                             gains=gains)
+            nfev += nf
+            err = max(err, float(np.max(np.abs(ym - ref[s, :n_scipy_samples])
+                                        / np.abs(ref[s, :n_scipy_samples]))))
+        wall = time.perf_counter() - t0
+        total = n_scipy_scenarios * n_scipy_samples
+        runs[method] = total / wall
+        out["scipy_per_sample"][method] = {
+            "samples_per_s": total / wall, "wall_s": wall, "scenarios": n_scipy_scenarios,
+            "samples": n_scipy_samples, "rtol": 1e-6, "atol": nm.ATOL.tolist(),
+            "rhs_evaluations_per_sample": nfev / total,
+            "max_rel_diff_vs_jax_fast_f64": err,
+            "extrapolated_s_for_reference": reference_batch * reference_samples * wall / total,
+        }
+    out["scipy_per_sample"].update(
+        samples_per_s=runs["RK45"], method="RK45 (LSODA beside it)",
+        note=(f"measured on {n_scipy_scenarios} scenario(s) x {n_scipy_samples} samples, one "
+              "solve_ivp call per 0.1-s sample, one core; extrapolated_s_for_reference = "
+              f"the time for {reference_batch} x {reference_samples} samples at that rate"))
+
+    t0 = time.perf_counter()
+    ym, _ = nm.closed_loop_rk4(th[:numpy_batch, :numpy_samples], off[:numpy_batch,
+                                                                       :numpy_samples],
+                               y0[:, :numpy_batch], table, n_sub=n_sub, dt=DT, gains=gains)
+    wall = time.perf_counter() - t0
+    total = numpy_batch * numpy_samples
+    out["numpy_fixed_step"] = {
+        "samples_per_s": total / wall, "solver_steps_per_s": total * n_sub / wall,
+        "wall_s": wall, "batch": numpy_batch, "samples": numpy_samples,
+        "rk4_steps_per_sample": n_sub,
+        "max_rel_diff_vs_jax_fast_f64": float(np.max(np.abs(ym - ref[:numpy_batch,
+                                                                       :numpy_samples])
+                                                     / np.abs(ref[:numpy_batch,
+                                                                  :numpy_samples]))),
+        "extrapolated_s_for_reference": reference_batch * reference_samples * wall / total,
+        "note": (f"measured on {numpy_batch} scenarios x {numpy_samples} samples (Python loop "
+                 "over samples and RK4 steps, NumPy over scenarios), extrapolated"),
+    }
+    return out, jax_run
+
+
+# --------------------------------------------------------------------------- accuracy
+
+
+def accuracy(n_scenarios, n_samples, jax_run) -> dict:
+    """The kernel (float64: the run `baselines` made; float32: run here) against the
+    adaptive Diffrax path (mvem.md section 11), on the first `n_scenarios` scenarios and
+    `n_samples` samples (a rollout is causal, so a prefix of a longer run is the run)."""
+    jax = _jax_setup()
+    import mvem_jax as mj
+    from mvem_jax._batched import simulate_closed_loop_batch
+
+    th, off, tr64 = jax_run
+    th, off = th[:n_scenarios, :n_samples], off[:n_scenarios, :n_samples]
+    P, C = _model(np.float64)
+    t0 = time.perf_counter()
+    acc = jax.jit(jax.vmap(lambda a, o: mj.simulate_closed_loop(
+        P, C, a, fuel_offset_kg_s=o, dt=DT, integrator=mj.ACCURATE)))(th, off)
+    acc = jax.block_until_ready(acc)
+    acc_s = time.perf_counter() - t0
+    res = {"scenarios": n_scenarios, "samples": n_samples, "reference": "mj.ACCURATE "
+           "(adaptive Tsit5, rtol 1e-9, atol 1e-11)", "reference_wall_s": acc_s,
+           "contract": 1e-3, "reference_ok": bool(np.all(np.asarray(acc.ok)))}
+    P32, C32 = _model(np.float32)
+    f32 = lambda x: jax.numpy.asarray(x, np.float32)
+    tr32 = simulate_closed_loop_batch(P32, C32, f32(th), fuel_offset_kg_s=f32(off), dt=DT)
+    runs = {"float32": (tr32, slice(None)), "float64": (tr64, slice(0, n_samples))}
+    for dtype, (tr, cut) in runs.items():
+        errs = {}
+        for name in ("y_meas", "y_true", "fuel_kg_s", "afr_instant"):
+            a = np.asarray(getattr(tr, name), np.float64)[:n_scenarios, cut]
+            r = np.asarray(getattr(acc, name))
+            errs[name] = float(np.max(np.abs(a - r) / np.maximum(np.abs(r), 1e-300)))
+        res[dtype] = {"max_rel_error": errs, "worst": max(errs.values()),
+                      "meets_contract": max(errs.values()) <= 1e-3,
+                      "ok": bool(np.all(np.asarray(tr.ok)[:n_scenarios]))}
+    return res
+
+
+# --------------------------------------------------------------------------- RLS, gradients
+
+
+def rls_timings(units, n_samples, repeats, seed) -> dict:
+    jax = _jax_setup()
+    import jax.numpy as jnp
+
+    try:
+        import fdi
+        fit_rls = fdi.fit_rls
+    except (ImportError, AttributeError) as e:
+        return {"skipped": f"fdi.fit_rls unavailable: {e}"}
+    rng = np.random.default_rng(seed)
+    rows = []
+    for h in units:
+        phi = jnp.asarray(np.concatenate([rng.uniform(0, 1, (n_samples, h)),
+                                          np.ones((n_samples, 1))], axis=1))
+        y = jnp.asarray(rng.uniform(0, 1, (n_samples, 4)))
+        t0 = time.perf_counter()
+        jax.block_until_ready(fit_rls(phi, y).w)
+        first = time.perf_counter() - t0
+        runs = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fit_rls(phi, y).w)
+            runs.append(time.perf_counter() - t0)
+        rows.append({"hidden": h, "features": h + 1, "outputs": 4, "samples": n_samples,
+                     "dtype": "float64", "first_call_s": first, "run_s": min(runs),
+                     "run_median_s": float(np.median(runs)), "repeats": repeats})
+    return {"rows": rows, "function": "fdi.fit_rls (lax.scan, one call per fit)"}
+
+
+def grad_epoch(repeats, seed, jax_run, mvem=True) -> dict:
+    """One gradient step through a rollout against one forward rollout, on the first
+    scenario of `jax_run` (from `baselines`): the closed-loop MVEM (skipped with
+    `mvem=False`: its gradient compiles in ~20 s) and the NARX free run on that
+    scenario's data."""
+    jax = _jax_setup()
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    import mvem_jax as mj
+
+    P, C = _model(np.float64)
+    th, off, tr = jax_run
+    th, off = th[0], off[0]
+    n_samples = int(th.shape[0])
+
+    def loss(kp):
+        ctrl = mj.Controller(C.table, mj.PIDGains(kp=kp, ti=C.gains.ti, td=C.gains.td))
+        tr = mj.simulate_closed_loop(P, ctrl, th, fuel_offset_kg_s=off, dt=DT)
+        return jnp.mean((tr.y_meas[:, 3] - 14.7) ** 2)
+
+    kp = jnp.asarray(1e-5)
+    out = {}
+    if not mvem:
+        out["mvem_closed_loop"] = {"skipped": "quick mode (the gradient compiles in ~20 s)"}
+    else:
+        out["mvem_closed_loop"] = _mvem_grad(loss, kp, n_samples, repeats)
+    try:
+        import fdi
+
+        u = jnp.stack([tr.throttle_deg[0], tr.fuel_kg_s[0]], axis=1)
+        y = tr.y_meas[0]
+        if mvem:
+            model = fdi.fit_narx_rls(u, y, hidden=15, key=jax.random.key(seed))
+        else:  # random centres: no K-means to compile
+            model = fdi.init_narx(u, y, hidden=15, key=jax.random.key(seed), centres="random")
+        fwd = eqx.filter_jit(lambda m: fdi.simulation_loss(m, u, y, loss="full"))
+        vg = eqx.filter_jit(eqx.filter_value_and_grad(
+            lambda m: fdi.simulation_loss(m, u, y, loss="full")))
+        res = {}
+        for name, fn in (("forward", fwd), ("grad", vg)):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(model))
+            res[name + "_first_call_s"] = time.perf_counter() - t0
+            runs = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                jax.block_until_ready(fn(model))
+                runs.append(time.perf_counter() - t0)
+            res[name + "_run_s"] = min(runs)
+        out["narx_free_run"] = {
+            "what": "value_and_grad of fdi.simulation_loss(loss='full') (one full-batch "
+                    "epoch) vs the loss alone, NARX RBF with 15 units", "samples": n_samples,
+            **res, "ratio": res["grad_run_s"] / res["forward_run_s"]}
+    except Exception as e:  # the fdi API is someone else's and may move
+        out["narx_free_run"] = {"skipped": f"{type(e).__name__}: {e}"}
+    return out
+
+
+def _mvem_grad(loss, kp, n_samples, repeats) -> dict:
+    jax = _jax_setup()
+    f_low, f_comp, f_first, f_runs, _ = _time(loss, (kp,), repeats)
+    g_low, g_comp, g_first, g_runs, _ = _time(jax.grad(loss), (kp,), repeats)
+    return {
+        "what": "d mean((AFR - 14.7)^2) / d K_p through simulate_closed_loop (fast path, "
+                "30 RK4 steps per sample, reverse mode), one scenario",
+        "samples": n_samples, "forward_run_s": min(f_runs), "grad_run_s": min(g_runs),
+        "ratio": min(g_runs) / min(f_runs), "forward_compile_s": f_low + f_comp,
+        "grad_compile_s": g_low + g_comp}
+
+
+# --------------------------------------------------------------------------- machine
+
+
+def _peak_memory() -> dict:
+    self_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    child_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return {"self_max_rss_mib": self_kb / 1024, "children_max_rss_mib": child_kb / 1024}
+
+
+def _machine() -> dict:
+    jax = _jax_setup()
+    model = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        affinity = len(os.sched_getaffinity(0))
+    except AttributeError:
+        affinity = os.cpu_count()
+    return {"cpu_model": model, "cpu_count": os.cpu_count(), "cpus_usable": affinity,
+            "platform": platform.platform(), "python": platform.python_version(),
+            "jax_backend": jax.default_backend(),
+            "jax_devices": [str(d) for d in jax.devices()]}
+
+
+def _versions() -> dict:
+    import importlib.metadata as md
+
+    out = {}
+    for name in ("jax", "jaxlib", "diffrax", "equinox", "numpy", "scipy", "optimistix",
+                 "optax"):
+        try:
+            out[name] = md.version(name)
+        except md.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def _load() -> list[float] | None:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
+# --------------------------------------------------------------------------- report
+
+
+def _ratios(rows, base) -> dict:
+    def pick(impl, dtype, dev, b=1024):
+        for r in rows:
+            if (r["implementation"], r["dtype"], r["devices"], r["batch"]) == (impl, dtype,
+                                                                               dev, b):
+                return r["samples_per_s"]
+        return None
+
+    out = {}
+    scipy = base["scipy_per_sample"]
+    for dtype in DTYPES:
+        for dev in DEVICES:
+            k = pick("batched_soa", dtype, dev)
+            if k is None:
+                continue
+            tag = f"{dtype}_{dev}dev_b1024"
+            out[f"batched_vs_scipy_rk45_{tag}"] = k / scipy["RK45"]["samples_per_s"]
+            out[f"batched_vs_scipy_lsoda_{tag}"] = k / scipy["LSODA"]["samples_per_s"]
+            out[f"batched_vs_numpy_rk4_{tag}"] = k / base["numpy_fixed_step"]["samples_per_s"]
+            v = pick("vmap_simulate_closed_loop", dtype, dev)
+            if v:
+                out[f"batched_vs_vmap_{tag}"] = k / v
+        one, two = pick("batched_soa", dtype, 1), pick("batched_soa", dtype, 2)
+        if one and two:
+            out[f"two_devices_speedup_{dtype}_b1024"] = two / one
+    return out
+
+
+def _targets(rows, acc) -> dict:
+    out = {}
+    for dtype, target in TARGETS.items():
+        r = [x for x in rows if x["implementation"] == "batched_soa" and x["dtype"] == dtype
+             and x["batch"] == 1024 and x["devices"] == max(DEVICES)]
+        got = r[0]["samples_per_s"] if r else None
+        out[f"{dtype}_b1024_2dev"] = {
+            "target_samples_per_s": target, "measured": got,
+            "met": None if got is None else bool(got >= target)}
+    comp = [x["compile_s"] + x["lower_s"] for x in rows if x["implementation"] == "batched_soa"]
+    out["compile_le_20s"] = {"max_lower_plus_compile_s": max(comp) if comp else None,
+                             "met": bool(comp) and max(comp) <= 20.0}
+    out["accuracy_contract_1e-3"] = {d: {"worst": acc[d]["worst"],
+                                         "met": acc[d]["meets_contract"]}
+                                     for d in DTYPES if d in acc}
+    return out
+
+
+def _markdown(res) -> str:
+    lines = ["# mvem-fdi bench", "",
+             f"{res['machine']['cpu_model']}, {res['machine']['cpu_count']} CPUs, "
+             f"{res['machine']['jax_backend']}; load average {res['load_average_before']} "
+             f"before, {res['load_average_after']} after. jax {res['versions']['jax']}, "
+             f"diffrax {res['versions']['diffrax']}.", "",
+             "## Closed-loop rollout (scenario-samples/s; 0.1-s samples, "
+             f"{res['rollout'][0]['rk4_steps_per_sample'] if res['rollout'] else '?'} RK4 "
+             "steps each)", "",
+             "| implementation | batch | dtype | devices | samples/s (best) | median | "
+             "RK4 steps/s | lower+compile s | first run s | run s (best) |",
+             "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in res["rollout"]:
+        lines.append(
+            f"| {r['implementation']} | {r['batch']} | {r['dtype']} | {r['devices']} | "
+            f"{r['samples_per_s']:.3g} | {r['samples_per_s_median']:.3g} | "
+            f"{r['solver_steps_per_s']:.3g} | {r['lower_s'] + r['compile_s']:.1f} | "
+            f"{r['first_run_s']:.2f} | {r['run_s']:.3f} |")
+    b = res["baselines"]
+    lines += ["", "## Baselines (same run, same model)", "",
+              "| baseline | samples/s | measured on | max rel. diff vs JAX fast path |",
+              "|---|---:|---|---:|"]
+    for m in ("RK45", "LSODA"):
+        s = b["scipy_per_sample"][m]
+        lines.append(f"| SciPy solve_ivp {m} per sample (rtol 1e-6) | {s['samples_per_s']:.3g}"
+                     f" | {s['scenarios']} x {s['samples']} (extrapolated) | "
+                     f"{s['max_rel_diff_vs_jax_fast_f64']:.1e} |")
+    n = b["numpy_fixed_step"]
+    lines.append(f"| NumPy RK4 vectorised, {n['rk4_steps_per_sample']} steps/sample | "
+                 f"{n['samples_per_s']:.3g} | {n['batch']} x {n['samples']} (extrapolated) | "
+                 f"{n['max_rel_diff_vs_jax_fast_f64']:.1e} |")
+    lines += ["", "## Ratios", ""] + [f"- {k}: {v:.3g}" for k, v in res["ratios"].items()]
+    a = res["accuracy"]
+    lines += ["", f"## Accuracy against the adaptive path ({a.get('scenarios', 0)} x "
+              f"{a.get('samples', 0)})", ""]
+    if "skipped" in a:
+        lines.append(f"- skipped: {a['skipped']}")
+    for d in DTYPES:
+        if d in a:
+            lines.append(f"- {d}: worst {a[d]['worst']:.2e} "
+                         f"({', '.join(f'{k} {v:.1e}' for k, v in a[d]['max_rel_error'].items())})")
+    lines += ["", "## Targets", ""] + [f"- {k}: {v}" for k, v in res["targets"].items()]
+    if "rows" in res["rls"]:
+        lines += ["", "## RLS (fdi.fit_rls, float64)", "", "| units | samples | run s | "
+                  "first call s |", "|---:|---:|---:|---:|"]
+        lines += [f"| {r['hidden']} | {r['samples']} | {r['run_s']:.4f} | "
+                  f"{r['first_call_s']:.2f} |" for r in res["rls"]["rows"]]
+    lines += ["", "## Gradient step vs forward rollout", ""]
+    for k, v in res["grad_epoch"].items():
+        if "ratio" in v:
+            lines.append(f"- {k}: forward {v['forward_run_s']:.3f} s, gradient "
+                         f"{v['grad_run_s']:.3f} s, ratio {v['ratio']:.1f} ({v['samples']} "
+                         "samples)")
+        else:
+            lines.append(f"- {k}: {v}")
+    pm = res["peak_memory"]
+    lines += ["", f"Peak memory (max RSS): this process {pm['self_max_rss_mib']:.0f} MiB, "
+              f"workers {pm['children_max_rss_mib']:.0f} MiB.", ""]
+    return "\n".join(lines)
+
+
+def _plot(res, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    keys = sorted({(r["implementation"], r["dtype"], r["devices"]) for r in res["rollout"]})
+    for impl, dtype, dev in keys:
+        rs = sorted((r for r in res["rollout"] if (r["implementation"], r["dtype"],
+                                                   r["devices"]) == (impl, dtype, dev)),
+                    key=lambda r: r["batch"])
+        ax.plot([r["batch"] for r in rs], [r["samples_per_s"] for r in rs],
+                marker="o" if impl == "batched_soa" else "s",
+                ls="-" if dev == 1 else "--", label=f"{impl} {dtype} {dev} dev")
+    b = res["baselines"]
+    for name, v, c in (("SciPy RK45 per sample", b["scipy_per_sample"]["RK45"], "k"),
+                       ("SciPy LSODA per sample", b["scipy_per_sample"]["LSODA"], "0.4"),
+                       ("NumPy RK4 vectorised", b["numpy_fixed_step"], "C7")):
+        ax.axhline(v["samples_per_s"], color=c, ls=":", lw=1)
+        ax.text(1, v["samples_per_s"] * 1.15, name, fontsize=7, color=c)
+    for dtype, t in TARGETS.items():
+        ax.axhline(t, color="C3", lw=0.6, alpha=0.5)
+        ax.text(1, t * 1.1, f"target {dtype} (1024, 2 cores)", fontsize=7, color="C3")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("batch (scenarios)")
+    ax.set_ylabel("scenario-samples / s")
+    ax.set_title("closed-loop rollout throughput")
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# --------------------------------------------------------------------------- main
+
+
+def main(*, quick: bool = False, seed: int = 0, out_dir: str | Path = "results/bench",
+         out: str | Path | None = None, batches=None, samples: int | None = None,
+         devices=None) -> dict:
+    """Run the benchmark suite; write JSON, Markdown and PNG; return the dict.
+
+    **Arguments:**
+    - `quick`: tiny batches and samples, one device, for smoke tests (< 30 s idle).
+    - `seed`: scenario seed. `out_dir`/`out`: where to write (`out` wins: FILE.json).
+    - `batches`, `samples`, `devices`: override the rollout grid.
+    """
+    jax = _jax_setup()
+    load_before = _load()
+    t_start = time.perf_counter()
+    if quick:
+        cfg = dict(batches=list(batches or (4,)), dtypes=list(DTYPES),
+                   samples=samples or 20, repeats=3, seed=seed, vmap_batches=[])
+        devices = tuple(devices or (1,))
+        scipy_cfg = (1, 40, 8, 5)
+        acc_cfg = None  # the adaptive reference compiles in ~10 s; tests/test_batched.py
+        rls_cfg = (RLS_UNITS, 300, 3)
+        grad_cfg = (3, False)
+    else:
+        cfg = dict(batches=list(batches or BATCHES), dtypes=list(DTYPES),
+                   samples=samples or N_SAMPLES, repeats=5, seed=seed,
+                   vmap_batches=list(VMAP_BATCHES))
+        devices = tuple(devices or DEVICES)
+        scipy_cfg = (2, 2070, 1024, 20)
+        acc_cfg = (2, 2070)
+        rls_cfg = (RLS_UNITS, N_SAMPLES, 5)
+        grad_cfg = (3, True)
+    rows, worker_mem, sections = [], {}, {}
+    tic = time.perf_counter()
+    for dev in devices:
+        print(f"rollout on {dev} device(s)", flush=True)
+        if dev == 1 and jax.device_count() >= 1 and not os.environ.get("MVEM_BENCH_SUBPROC"):
+            rows += rollout_rows(cfg["batches"], cfg["dtypes"], cfg["samples"],
+                                 cfg["repeats"], 1, seed, cfg["vmap_batches"])
+        else:
+            r, worker_mem[str(dev)] = _rollout_subprocess(cfg, dev)
+            rows += r
+    sections["rollout"] = time.perf_counter() - tic
+
+    def timed(name, fn, *a, **k):
+        print(name, flush=True)
+        t = time.perf_counter()
+        r = fn(*a, **k)
+        sections[name] = time.perf_counter() - t
+        return r
+
+    base, jax_run = timed("baselines", baselines, *scipy_cfg, seed)
+    acc = ({"skipped": "quick mode (tests/test_batched.py checks the contract)"}
+           if acc_cfg is None else timed("accuracy", accuracy, *acc_cfg, jax_run))
+    rls = timed("rls", rls_timings, *rls_cfg, seed)
+    grad = timed("grad_epoch", grad_epoch, grad_cfg[0], seed, jax_run, mvem=grad_cfg[1])
+    res = {
+        "rollout": rows, "baselines": base, "accuracy": acc,
+        "rls": rls, "grad_epoch": grad, "ratios": _ratios(rows, base),
+        "targets": _targets(rows, acc), "machine": _machine(), "versions": _versions(),
+        "peak_memory": {**_peak_memory(), "workers": worker_mem},
+        "load_average_before": load_before, "load_average_after": _load(),
+        "config": {"quick": quick, "seed": seed, **cfg, "devices": list(devices),
+                   "dt": DT, "compilation_cache": "off",
+                   "kernel": "mvem_jax._batched.simulate_closed_loop_batch"},
+        "wall_s": time.perf_counter() - t_start, "section_wall_s": sections,
+    }
+    path = Path(out) if out is not None else Path(out_dir) / "bench.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(res, indent=2))
+    path.with_suffix(".md").write_text(_markdown(res))
+    _plot(res, path.with_suffix(".png"))
+    print(f"wrote {path}, {path.with_suffix('.md')}, {path.with_suffix('.png')}")
+    return res
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Register `mvem-fdi bench` on an argparse subparsers object."""
+    p = subparsers.add_parser(
+        "bench", help="benchmark suite: rollout throughput, baselines, RLS, gradients",
+        description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
+    p.add_argument("--out", required=True, help="FILE.json (FILE.md and FILE.png beside it)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batches", default=None,
+                   help="comma-separated batch sizes (default 1,64,1024,8192)")
+    p.add_argument("--samples", type=int, default=None, help="samples per scenario")
+    p.add_argument("--devices", default=None, help="comma-separated device counts (1,2)")
+    p.set_defaults(func=cmd_bench)
+    return p
+
+
+def cmd_bench(args) -> int:
+    split = lambda s: None if s is None else tuple(int(x) for x in s.split(","))
+    main(quick=args.quick, seed=args.seed, out=args.out, batches=split(args.batches),
+         samples=args.samples, devices=split(args.devices))
+    return 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) > 2 and sys.argv[1] == "--_worker":
+        _worker(json.loads(sys.argv[2]))
+        sys.exit(0)
+    ap = argparse.ArgumentParser(prog="python -m experiments.bench")
+    sub = ap.add_subparsers(dest="command", required=True)
+    add_parser(sub)
+    a = ap.parse_args(["bench", *sys.argv[1:]])
+    sys.exit(a.func(a))

@@ -1,0 +1,505 @@
+"""Sweeps: the CSV and JSON against single-scenario runs, determinism and the detector
+cache, sharded = unsharded, two processes on localhost = one, bad input, and the
+detector's save/load round trip.
+
+Compilation dominates, so every sweep here shares one small shape (300 samples, chunk 4)
+and one tiny detector built once per module; the sharded and the two-process runs start
+as subprocesses when the module's fixture is built and run while the in-process tests do.
+"""
+
+import argparse
+import csv
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fdi
+import mvem_jax as mj
+from experiments import sweep
+from fdi._detector_io import (
+    DetectorFormatError,
+    DetectorNotFoundError,
+    load_detector,
+    save_detector,
+)
+from fdi._scenarios import run_scenario
+from fdi._sweep import ROC_SCALES, consecutive_score
+
+ROOT = Path(__file__).resolve().parents[1]
+N, DT, WARMUP, GRACE = 300, 0.1, 30, 20
+SUBPROCESS_TIMEOUT_S = 420
+
+CONFIG = """
+samples = 300
+dt = 0.1
+seeds = 2
+noise = "default"
+chunk = 4
+seed = 7
+warmup_samples = 30
+grace_samples = 20
+
+[detector]
+{detector}
+
+[schedule]
+kind = "prbs"
+low_deg = 20.0
+high_deg = 60.0
+hold_min_samples = 10
+hold_max_samples = 40
+amplitude_kg_s = 5e-5
+
+[[fault]]
+name = "air_leak"
+magnitudes = [0.0, 0.5]
+onsets_s = [10.0]
+duration_s = 5.0
+
+[[fault]]
+name = "injector"
+magnitudes = [-0.99]
+onsets_s = [10.0]
+duration_s = inf
+
+[[fault]]
+name = "speed_sensor"
+magnitudes = {{start = -0.5, stop = 0.5, num = 2}}
+onsets_s = [12.0]
+duration_s = 5.0
+"""
+N_SCENARIOS = (2 + 1 + 2) * 2  # 10: three chunks of 4, the last one padded
+
+
+def _tiny_detector(params, controller, sim):
+    """An RLS model (8 units) on one healthy run, bands from another, and a small
+    classifier on arbitrary labels: realistic residuals, cheap to build."""
+    runs = [sim(jax.random.key(s), mj.no_faults()) for s in (101, 102)]
+    u = [fdi.inputs_of(r) for r in runs]
+    model = fdi.fit_narx_rls(u[0], runs[0].y_meas, 8, "paper_text", key=jax.random.key(0),
+                             n_init=1)
+    det0 = fdi.Detector(model, fdi.Thresholds.symmetric(jnp.ones(4)), None, 0.9, 0.1, 3)
+    d = fdi.diagnose(det0, u[1], runs[1].y_meas)
+    bands = fdi.thresholds_from_fault_free(d.filtered[WARMUP:], quantile=0.999, margin=0.1)
+    labels = np.random.default_rng(0).integers(0, fdi.N_CLASSES, N - WARMUP)
+    clf = fdi.fit_classifier(np.asarray(d.raw[WARMUP:]), labels, 5, key=jax.random.key(1),
+                             n_init=1)
+    return fdi.Detector(model, bands, clf, 0.9, 0.1, 3)
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _spawn(args, out_log, devices=1):
+    env = dict(os.environ, MVEM_FDI_CACHE="off", JAX_PLATFORMS="cpu")
+    env.pop("XLA_FLAGS", None)
+    if devices > 1:
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    log = open(out_log, "w")
+    return subprocess.Popen([sys.executable, "-m", "experiments.sweep", *args], cwd=ROOT,
+                            env=env, stdout=log, stderr=subprocess.STDOUT), log
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    base = tmp_path_factory.mktemp("sweep")
+    params = mj.EngineParams()
+    controller = mj.default_controller(params)
+    sim = jax.jit(lambda key, faults: run_scenario(
+        params, controller, key, faults, 5e-5, 0.002, n_samples=N, dt=DT,
+        schedule=dict(low_deg=20.0, high_deg=60.0, hold_min_samples=10,
+                      hold_max_samples=40)))
+    det = _tiny_detector(params, controller, sim)
+    det_dir = save_detector(base / "det", det, {"dt": DT, "note": "tiny test detector"})
+    config = base / "sweep.toml"
+    config.write_text(CONFIG.format(detector=f'model = "{det_dir}"'))
+    # One two-process run on localhost, started now so that it overlaps the in-process
+    # tests: process 0 has two host devices (XLA_FLAGS set before jax is imported, so its
+    # chunks are sharded), process 1 one device.
+    port = _free_port()
+    procs = {"two": [_spawn(["--config", str(config), "--out", str(base / "two"),
+                             "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+                             "--process-id", str(i), "--wait-timeout", "300"],
+                            base / f"two-{i}.log", devices=2 - i) for i in (0, 1)]}
+    yield dict(base=base, params=params, controller=controller, sim=sim, det=det,
+               det_dir=det_dir, config=config, procs=procs)
+    for group in procs.values():
+        for p, log in group:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+            log.close()
+
+
+def _wait(tiny, name):
+    logs = []
+    for p, log in tiny["procs"][name]:
+        try:
+            p.wait(timeout=SUBPROCESS_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+        log.flush()
+        logs.append(Path(log.name).read_text()[-3000:])
+        assert p.returncode == 0, f"{name} run failed:\n" + "\n".join(logs)
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def single_run(tiny):
+    out = tiny["base"] / "one"
+    summary = sweep.main(tiny["config"], out, verbose=False)
+    return out, summary
+
+
+def _float(s):
+    return math.nan if s == "" else float(s)
+
+
+# ------------------------------------------------------------------------------ results
+
+
+def test_rows_match_single_scenario_runs(tiny, single_run):
+    out, summary = single_run
+    rows = _rows(out / "scenarios.csv")
+    assert list(rows[0]) == list(sweep.CSV_COLUMNS)
+    assert len(rows) == N_SCENARIOS == summary["n_scenarios"]
+    det, sim = tiny["det"], tiny["sim"]
+    diagnose = jax.jit(fdi.diagnose)
+    classes = ("no_fault", *mj.FAULT_NAMES)
+    for row in rows:
+        mag, onset = float(row["magnitude"]), float(row["onset_s"])
+        k_on = round(onset / DT)
+        k_off = N if row["fault"] == "injector" else k_on + round(float(row["duration_s"]) / DT)
+        faults = mj.make_faults({row["fault"]: (mag, (k_on - 0.5) * DT, (k_off - 0.5) * DT)})
+        key = jax.random.fold_in(jax.random.key(7), int(row["seed"]))
+        traj = sim(key, faults)
+        if row["fault"] == "injector":  # f = -0.99: the engine stalls -> failed, not a crash
+            assert not bool(traj.ok) and row["status"] == "failed"
+            assert row["detected"] == row["tdr"] == row["isolated_as"] == ""
+            continue
+        assert bool(traj.ok) and row["status"] == "ok"
+        d = diagnose(det, fdi.inputs_of(traj), traj.y_meas)
+        labels = np.asarray(traj.label)
+        s = fdi.summarise_scenario(np.asarray(d.alarm), labels, dt=DT, warmup=WARMUP,
+                                   grace=GRACE, decision=np.asarray(d.decision))
+        alarm = np.asarray(d.alarm) & (np.arange(N) >= WARMUP)
+        np.testing.assert_allclose(_float(row["far"]), s["detection"]["false_alarm_rate"],
+                                   rtol=1e-12)
+        win = alarm[k_on:min(k_off + GRACE, N)]
+        if mag == 0:  # no fault: a false detection in the nominal window
+            assert row["detected"] == ("true" if win.any() else "false")
+            assert row["tdr"] == row["isolated"] == ""
+        else:
+            pf = s["detection"]["per_fault"][row["fault"]]
+            assert row["detected"] == ("true" if pf["detected"] else "false")
+            np.testing.assert_allclose(_float(row["tdr"]), pf["tdr"], rtol=1e-12)
+            if pf["delay_s"] is not None:
+                np.testing.assert_allclose(float(row["delay_s"]), pf["delay_s"], atol=1e-9)
+            iso = s["isolation"]["per_fault"][row["fault"]]
+            assert row["isolated"] == ("true" if iso["isolated"] else "false")
+            if iso["delay_s"] is None:
+                assert row["isolation_delay_s"] == ""
+            else:
+                np.testing.assert_allclose(float(row["isolation_delay_s"]), iso["delay_s"],
+                                           atol=1e-9)
+        if win.any():
+            assert np.isclose(float(row["delay_s"]), np.argmax(win) * DT, atol=1e-9)
+        in_fault = alarm & (np.arange(N) >= k_on) & (np.arange(N) < k_off)
+        dec = np.asarray(d.decision)[in_fault]
+        expect = classes[np.bincount(dec, minlength=7).argmax()] if dec.size else "no_fault"
+        assert row["isolated_as"] == expect
+        score = consecutive_score(d.filtered, det.thresholds.lower, det.thresholds.upper, 3)
+        peak = np.max(np.asarray(score)[max(k_on, WARMUP):min(k_off + GRACE, N)])
+        np.testing.assert_allclose(float(row["peak_score"]), peak, rtol=1e-9)
+
+
+def test_summary_from_rows(single_run):
+    out, summary = single_run
+    rows = _rows(out / "scenarios.csv")
+    assert summary["n_failed"] == sum(r["status"] == "failed" for r in rows) == 2
+    assert summary["version"] == mj.__version__
+    assert summary["config"]["samples"] == N and summary["config"]["seed"] == 7
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk["per_fault"].keys() == summary["per_fault"].keys()
+    for name, table in summary["per_fault"].items():
+        mine = [r for r in rows if r["fault"] == name]
+        for m in table["magnitudes"]:
+            cell = table[sweep.mag_key(m)]
+            got = [r for r in mine if float(r["magnitude"]) == m]
+            ok = [r for r in got if r["status"] == "ok"]
+            assert cell["n"] == len(got) and cell["n_failed"] == len(got) - len(ok)
+            if not ok:  # failed scenarios are never averaged
+                assert cell["detection_probability"] is None and cell["tdr"] is None
+                continue
+            assert cell["detection_probability"] == np.mean([r["detected"] == "true"
+                                                             for r in ok])
+            delays = [float(r["delay_s"]) for r in ok if r["detected"] == "true"]
+            if delays:
+                np.testing.assert_allclose(cell["mean_delay_s"], np.mean(delays), atol=1e-9)
+                np.testing.assert_allclose(cell["p90_delay_s"], np.percentile(delays, 90),
+                                           atol=1e-9)
+        faulty = [r for r in mine if r["status"] == "ok" and float(r["magnitude"]) != 0]
+        if faulty:
+            mdf = fdi.minimum_detectable_fault([float(r["magnitude"]) for r in faulty],
+                                               [r["detected"] == "true" for r in faulty],
+                                               [float(r["far"]) for r in faulty])
+            assert table["mdf"] == mdf
+            assert 0.0 <= table["auc"] <= 1.0
+            assert len(table["roc"]["far"]) == len(ROC_SCALES)
+        else:
+            assert table["auc"] is None and table["mdf"] is None
+    conf = np.asarray(summary["confusion"]["counts"])
+    assert conf.shape == (7, 7) and conf.sum() > 0
+    for fig in ("detectability.png", "delay.png", "roc.png", "confusion.png"):
+        assert (out / fig).stat().st_size > 0 and fig in summary["figures"]
+
+
+def test_rerun_is_bit_identical_and_detector_cache(tiny, single_run, monkeypatch, tmp_path):
+    """Same config and seed -> the same bytes; `train = "reproduce"` trains once, caches
+    the detector in DIR/detector/ and reuses it."""
+    from experiments import reproduce
+
+    calls = []
+
+    class Trained:
+        detector = tiny["det"]
+
+    def fake_train(cfg, seed=0, stages=None, n_test=0):
+        calls.append((cfg.dt, seed))
+        return Trained()
+
+    monkeypatch.setattr(reproduce, "train", fake_train)
+    config = tmp_path / "train.toml"
+    config.write_text(CONFIG.format(detector='train = "reproduce"\nquick = true'))
+    out = tmp_path / "out"
+    first = sweep.main(config, out, verbose=False)
+    assert calls == [(DT, 0)] and not first["detector"]["cached"]
+    assert (out / "detector" / "detector.json").is_file()
+    second = sweep.main(config, out, verbose=False)
+    assert calls == [(DT, 0)] and second["detector"]["cached"]
+    ref = (single_run[0] / "scenarios.csv").read_bytes()
+    assert (out / "scenarios.csv").read_bytes() == ref
+
+
+FLOAT_COLUMNS = {"magnitude", "onset_s", "delay_s", "tdr", "far", "isolation_delay_s",
+                 "duration_s", "noise", "peak_score"}
+
+
+def test_sharded_equals_unsharded(tiny, single_run):
+    """Process 0 of the two-process run shards its chunks over two host devices: every
+    discrete field is identical to the one-device run, floats agree to rounding (the
+    vector width of the rollout blocks and of the scoring differs, so the last bits of
+    `peak_score` may), and the rates, which are ratios of counts, exactly."""
+    _wait(tiny, "two")
+    out = tiny["base"] / "two"
+    man = json.loads((out / "part-0.json").read_text())
+    assert man["timings"]["devices"] == 2 and man["timings"]["chunk_padded"] == 4
+    ref = {r["scenario"]: r for r in _rows(single_run[0] / "scenarios.csv")}
+    rows = _rows(out / "part-0.csv")
+    assert rows
+    for r in rows:
+        for k in sweep.CSV_COLUMNS:
+            if k == "peak_score":
+                np.testing.assert_allclose(_float(r[k]), _float(ref[r["scenario"]][k]),
+                                           rtol=1e-12)
+            else:
+                assert r[k] == ref[r["scenario"]][k], k
+
+
+def test_two_processes_equal_one(tiny, single_run):
+    _wait(tiny, "two")
+    out = tiny["base"] / "two"
+    parts = [_rows(out / f"part-{i}.csv") for i in (0, 1)]
+    # chunk i -> process i % 2: chunks 0 and 2 (scenarios 0-3, 8-9) and chunk 1 (4-7)
+    assert [int(r["scenario"]) for r in parts[0]] == [0, 1, 2, 3, 8, 9]
+    assert [int(r["scenario"]) for r in parts[1]] == [4, 5, 6, 7]
+    ref_text = (single_run[0] / "scenarios.csv").read_text().splitlines()
+    got_text = (out / "scenarios.csv").read_text().splitlines()
+    assert got_text[0] == ref_text[0] and len(got_text) == len(ref_text)
+    # process 1 ran on one device like the one-process run: its rows are the same bytes
+    for i in range(4, 8):
+        assert got_text[1 + i] == ref_text[1 + i]
+    s1 = json.loads((out / "summary.json").read_text())
+    s0 = json.loads((single_run[0] / "summary.json").read_text())
+    assert s1["per_fault"] == s0["per_fault"] and s1["confusion"] == s0["confusion"]
+    assert s1["n_scenarios"] == s0["n_scenarios"] and s1["n_failed"] == s0["n_failed"]
+    assert s1["num_processes"] == 2 and s1["fingerprint"] == s0["fingerprint"]
+    # --merge redoes the merge from the parts alone
+    again = sweep.main(tiny["config"], out, num_processes=2, merge_only=True, verbose=False)
+    assert again["per_fault"] == s1["per_fault"]
+
+
+# ------------------------------------------------------------------------------ bad input
+
+
+def _config(tmp_path, text, name="c.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("edit, error, match", [
+    (("samples = 300", "sampels = 300"), sweep.UnknownKeyError, "did you mean 'samples'"),
+    (("kind = \"prbs\"", "kind = \"prbs\"\nhold_mni_samples = 3"), sweep.UnknownKeyError,
+     "hold_min_samples"),
+    (("duration_s = 5.0\n\n[[fault]]\nname = \"injector\"",
+      "duration_s = 5.0\nonset_s = 1.0\n\n[[fault]]\nname = \"injector\""),
+     sweep.UnknownKeyError, "onsets_s"),
+    (("magnitudes = [0.0, 0.5]", "magnitudes = [0.0, 1.2]"), sweep.MagnitudeRangeError,
+     "air_leak"),
+    (("magnitudes = [0.0, 0.5]", "magnitudes = [-0.1]"), sweep.MagnitudeRangeError, "leak"),
+    (("magnitudes = [-0.99]", "magnitudes = [-1.0]"), sweep.MagnitudeRangeError, "injector"),
+    (("magnitudes = [0.0, 0.5]", "magnitudes = []"), sweep.EmptyGridError, "magnitudes"),
+    (("seeds = 2", "seeds = 0"), sweep.EmptyGridError, "seeds"),
+    (("onsets_s = [10.0]", "onsets_s = [1.0]"), sweep.SweepConfigError, "warm-up"),
+    (("name = \"air_leak\"", "name = \"air_leek\""), sweep.SweepConfigError,
+     "did you mean 'air_leak'"),
+    (("noise = \"default\"", "noise = \"loud\""), sweep.SweepConfigError, "noise"),
+    (("kind = \"prbs\"", "kind = \"stair\""), sweep.SweepConfigError, "staircase"),
+])
+def test_bad_config_named_errors(tiny, tmp_path, edit, error, match):
+    text = CONFIG.format(detector=f'model = "{tiny["det_dir"]}"')
+    assert edit[0] in text
+    with pytest.raises(error, match=match):
+        sweep.load_config(_config(tmp_path, text.replace(edit[0], edit[1], 1)))
+
+
+def test_empty_grid_missing_model_and_memory(tiny, tmp_path):
+    text = CONFIG.format(detector=f'model = "{tiny["det_dir"]}"')
+    head = text[:text.index("[[fault]]")]
+    with pytest.raises(sweep.EmptyGridError):
+        sweep.load_config(_config(tmp_path, head))
+    missing = CONFIG.format(detector=f'model = "{tmp_path / "nowhere"}"')
+    with pytest.raises(sweep.ModelNotFoundError, match="nowhere") as e:
+        sweep.load_config(_config(tmp_path, missing))
+    assert isinstance(e.value, FileNotFoundError) and isinstance(e.value, ValueError)
+    with pytest.raises(sweep.SweepConfigError, match="no such file"):
+        sweep.load_config(tmp_path / "absent.toml")
+    with pytest.raises(sweep.SweepConfigError, match="valid TOML"):
+        sweep.load_config(_config(tmp_path, "samples = = 3"))
+    # a chunk that cannot fit: estimated from samples x state x dtype against the RAM
+    with pytest.raises(sweep.ChunkTooLargeError, match="chunk <="):
+        sweep.check_memory(10**6, 2070, available=8 * 2**30)
+    sweep.check_memory(1024, 2070, available=64 * 2**30)
+
+
+def test_cli_parser(tiny, tmp_path):
+    ap = argparse.ArgumentParser(prog="mvem-fdi")
+    sub = ap.add_subparsers(dest="command", required=True)
+    sweep.add_parser(sub)
+    args = ap.parse_args(["sweep", "--config", "c.toml", "--out", "o", "--coordinator",
+                          "127.0.0.1:1234", "--num-processes", "2", "--process-id", "1"])
+    assert (args.config, args.out, args.coordinator, args.num_processes, args.process_id) == \
+        ("c.toml", "o", "127.0.0.1:1234", 2, 1)
+    assert args.func is sweep.cmd_sweep
+    bad = _config(tmp_path, CONFIG.format(detector=f'model = "{tiny["det_dir"]}"')
+                  .replace("chunk = 4", "chunkk = 4"))
+    args = ap.parse_args(["sweep", "--config", str(bad), "--out", str(tmp_path / "o")])
+    with pytest.raises(sweep.UnknownKeyError, match="did you mean 'chunk'"):
+        args.func(args)
+    with pytest.raises(sweep.SweepConfigError, match="--coordinator"):
+        sweep.main(bad, tmp_path / "o", num_processes=2, process_id=1)
+
+
+# ------------------------------------------------------------------------------ pieces
+
+
+def test_consecutive_score_is_band_exceedance_held():
+    rng = np.random.default_rng(3)
+    e = jnp.asarray(rng.normal(size=(200, 4)))
+    th = fdi.Thresholds(lower=[-1.5, -2.0, -1.0, -1.2], upper=[1.0, 2.5, 1.1, 1.4])
+    score = jax.jit(consecutive_score, static_argnums=3)
+    alarm = jax.jit(lambda e, th, n: fdi.detect(e, th, n).alarm, static_argnums=2)
+    np.testing.assert_array_equal(score(e, th.lower, th.upper, 1), fdi.band_exceedance(e, th))
+    centre = 0.5 * (th.lower + th.upper)
+    scaled = fdi.Thresholds(centre + 2.0 * (th.lower - centre),
+                            centre + 2.0 * (th.upper - centre))
+    for n in (1, 3):  # score > alpha <=> the detector with the bands scaled by alpha alarms
+        s = np.asarray(score(e, th.lower, th.upper, n))
+        np.testing.assert_array_equal(s > 1.0, alarm(e, th, n))
+        np.testing.assert_array_equal(s > 2.0, alarm(e, scaled, n))
+
+
+# ------------------------------------------------------------------------------ detector io
+
+
+def _synthetic_detector(classifier=True):
+    rng = np.random.default_rng(5)
+    spec = fdi.RegressorSpec.preset("paper_text")
+    d = spec.n_regressors(2, 4)
+    net = fdi.RBFNetwork(jnp.asarray(rng.uniform(size=(6, d))), jnp.asarray(0.731234567891),
+                         jnp.asarray(rng.normal(size=(4, 6))), jnp.asarray(rng.normal(size=4)))
+    model = fdi.NARXModel(net, fdi.MinMaxScaler(jnp.asarray([20.0, 1e-3]),
+                                                jnp.asarray([60.0, 4e-3])),
+                          fdi.MinMaxScaler(jnp.asarray([800.0, 0.3, 290.0, 13.0]),
+                                           jnp.asarray([5000.0, 1.0, 310.0, 16.0])), spec)
+    clf = None
+    if classifier:
+        cnet = fdi.RBFNetwork(jnp.asarray(rng.uniform(size=(5, 4))),
+                              jnp.asarray(rng.uniform(0.5, 1.0, size=5)),
+                              jnp.asarray(rng.normal(size=(7, 5))),
+                              jnp.asarray(rng.normal(size=7)))
+        clf = fdi.FaultClassifier(fdi.MinMaxScaler(jnp.asarray(-rng.uniform(size=4)),
+                                                   jnp.asarray(rng.uniform(size=4))), cnet)
+    th = fdi.Thresholds(lower=-rng.uniform(0.01, 0.1, 4), upper=rng.uniform(0.01, 0.1, 4))
+    return fdi.Detector(model, th, clf, 0.9123456789, 0.1, n_consecutive=4, scaled=False)
+
+
+def _assert_identical(a, b):
+    la, ta = jax.tree_util.tree_flatten(a)
+    lb, tb = jax.tree_util.tree_flatten(b)
+    assert ta == tb and len(la) == len(lb)
+    for x, y in zip(la, lb):
+        assert x.dtype == y.dtype and x.shape == y.shape
+        assert np.asarray(x).tobytes() == np.asarray(y).tobytes()
+
+
+@pytest.mark.parametrize("classifier", [True, False])
+def test_detector_round_trip_bit_for_bit(tmp_path, classifier):
+    det = _synthetic_detector(classifier)
+    meta = {"train": "reproduce", "seed": 3, "dt": 0.1}
+    save_detector(tmp_path / "d", det, meta)
+    back, meta2 = load_detector(tmp_path / "d")
+    _assert_identical(det, back)
+    assert meta2 == meta and back.n_consecutive == 4 and back.scaled is False
+    assert (back.classifier is None) == (not classifier)
+    assert not any(p.name.endswith(".tmp") for p in (tmp_path / "d").iterdir())
+    assert eqx.tree_equal(det, back)  # same treedef (static fields) and equal leaves
+
+
+def test_detector_load_errors(tmp_path):
+    with pytest.raises(DetectorNotFoundError, match="does not exist"):
+        load_detector(tmp_path / "none")
+    d = save_detector(tmp_path / "d", _synthetic_detector(), {})
+    side = json.loads((d / "detector.json").read_text())
+    (d / "detector.json").write_text(json.dumps(dict(side, format_version=99)))
+    with pytest.raises(DetectorFormatError, match="version 99"):
+        load_detector(d)
+    (d / "detector.json").write_text(json.dumps(side))
+    leaves = (d / "detector.eqx").read_bytes()
+    (d / "detector.eqx").write_bytes(leaves[:-8] + b"\0" * 8)
+    with pytest.raises(DetectorFormatError, match="SHA-256"):
+        load_detector(d)
+    (d / "detector.eqx").unlink()
+    with pytest.raises(DetectorNotFoundError, match="leaf file"):
+        load_detector(d)
+    with pytest.raises(ValueError, match="JSON-serialisable"):
+        save_detector(tmp_path / "e", _synthetic_detector(), {"x": object()})
