@@ -108,8 +108,12 @@ def _model(dtype):
     return cast(P), cast(C)
 
 
-def _time(fn, args, repeats: int):
-    """(lower_s, compile_s, first_run_s, [run_s...], compiled) with block_until_ready."""
+def _time(fn, args, repeats: int, cpu_times: list | None = None):
+    """(lower_s, compile_s, first_run_s, [run_s...], outputs) with block_until_ready.
+
+    `cpu_times`, if given, receives the process CPU time of each timed run (all
+    threads): on a shared machine, scenario-samples per CPU-second is the steadier
+    number; wall time is the one reported as throughput."""
     jax = _jax_setup()
     t0 = time.perf_counter()
     lowered = jax.jit(fn).lower(*args)
@@ -120,9 +124,11 @@ def _time(fn, args, repeats: int):
     t3 = time.perf_counter()
     runs = []
     for _ in range(repeats):
-        s = time.perf_counter()
+        s, c = time.perf_counter(), time.process_time()
         out = jax.block_until_ready(compiled(*args))
         runs.append(time.perf_counter() - s)
+        if cpu_times is not None:
+            cpu_times.append(time.process_time() - c)
     return t1 - t0, t2 - t1, t3 - t2, runs, out
 
 
@@ -173,7 +179,8 @@ def rollout_rows(batches, dtypes, n_samples, repeats, devices: int, seed: int,
                             "batch"))
                         args = jax.device_put(args, sh)
                 reps = repeats if b * n_samples <= 1024 * 2070 else max(3, repeats - 2)
-                lower_s, compile_s, first_s, runs, out = _time(fn, args, reps)
+                cpu = []
+                lower_s, compile_s, first_s, runs, out = _time(fn, args, reps, cpu)
                 best, med = min(runs), float(np.median(runs))
                 ok = np.asarray(out[3])
                 rows.append({
@@ -184,6 +191,7 @@ def rollout_rows(batches, dtypes, n_samples, repeats, devices: int, seed: int,
                     "solver_steps_per_s": b * n_samples * n_sub / best,
                     "lower_s": lower_s, "compile_s": compile_s, "first_run_s": first_s,
                     "run_s": best, "run_median_s": med, "repeats": len(runs),
+                    "cpu_s": min(cpu), "samples_per_cpu_s": b * n_samples / min(cpu),
                     "block_size": DEFAULT_BLOCK_SIZE if impl == "batched_soa" else None,
                     "platform": jax.devices()[0].platform,
                     "ok_fraction": float(ok.mean()),
@@ -552,13 +560,14 @@ def _markdown(res) -> str:
              f"{res['rollout'][0]['rk4_steps_per_sample'] if res['rollout'] else '?'} RK4 "
              "steps each)", "",
              "| implementation | batch | dtype | devices | samples/s (best) | median | "
-             "RK4 steps/s | lower+compile s | first run s | run s (best) |",
-             "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
+             "samples/CPU-s | RK4 steps/s | lower+compile s | first run s | run s (best) |",
+             "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in res["rollout"]:
         lines.append(
             f"| {r['implementation']} | {r['batch']} | {r['dtype']} | {r['devices']} | "
             f"{r['samples_per_s']:.3g} | {r['samples_per_s_median']:.3g} | "
-            f"{r['solver_steps_per_s']:.3g} | {r['lower_s'] + r['compile_s']:.1f} | "
+            f"{r.get('samples_per_cpu_s', float('nan')):.3g} | {r['solver_steps_per_s']:.3g} | "
+            f"{r['lower_s'] + r['compile_s']:.1f} | "
             f"{r['first_run_s']:.2f} | {r['run_s']:.3f} |")
     b = res["baselines"]
     lines += ["", "## Baselines (same run, same model)", "",

@@ -167,10 +167,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--inputs", help="CSV with time_s,throttle_deg[,fuel_kg_s] to replay")
     s.add_argument("--out", required=True, help="FILE.csv or FILE.npz")
     s.set_defaults(func=cmd_simulate)
+
+    # commands that live beside their experiments
+    from . import bench, fit_params, sweep
+
+    sweep.add_parser(sub)
+    bench.add_parser(sub)
+    fit_params.add_parser(sub)
     return p
 
 
 def main(argv=None) -> int:
+    _x64()  # before anything creates an array (module-level constants included)
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)

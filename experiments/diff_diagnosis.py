@@ -70,11 +70,13 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/diff_diagnosis"
             print(msg, flush=True)
 
     cpu = [time.process_time()]
+    cpu_times: dict[str, float] = {}
 
-    def lap(name, t):
+    def lap(name, t):  # wall and CPU time per stage (compile time dominates)
         timings[name] = time.perf_counter() - t
         c = time.process_time()
-        log(f"  {name}: {timings[name]:.1f} s (CPU {c - cpu[0]:.1f} s)")
+        cpu_times[name] = c - cpu[0]
+        log(f"  {name}: {timings[name]:.1f} s (CPU {cpu_times[name]:.1f} s)")
         cpu[0] = c
 
     P = mj.EngineParams()
@@ -84,6 +86,9 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/diff_diagnosis"
     lap("feed-forward table", t)
     zeros = jnp.zeros(N_RECORD)
 
+    def f64(x):
+        return jnp.asarray(x, jnp.float64)
+
     def record(key, faults: mj.FaultSet, prbs_amplitude=0.0, noise=NOISE):
         """A closed-loop record as `fdi.run_scenario` makes it (same keys, same split)."""
         k_sched, k_noise = jax.random.split(key)
@@ -91,8 +96,9 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/diff_diagnosis"
         times = DT * jnp.arange(N_RECORD)
         act = fault_activity(times, faults.magnitude, faults.onset_s, faults.end_s)
         off = zeros if prbs_amplitude == 0 else sched.fuel_offset_kg_s
-        rec = simulate_record(P, ctrl, sched.throttle_deg, off, act, jnp.asarray(0.0),
-                              jnp.asarray(noise), k_noise, dt=DT)
+        # strongly typed scalars, as `replay_carries` passes them: one compiled rollout
+        rec = simulate_record(P, ctrl, sched.throttle_deg, off, act, f64(0.0), f64(noise),
+                              k_noise, dt=DT)
         return sched.throttle_deg, off, rec
 
     # ------------------------------------------------------------ 1. signatures
@@ -103,14 +109,13 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/diff_diagnosis"
     # the check: central differences of the steady outputs, all 12 perturbations of one
     # operating point in one vmapped call
     h = 1e-5
-    pm = jnp.concatenate([jnp.eye(6), -jnp.eye(6)]) * h
+    pm = jnp.concatenate([jnp.eye(6), -jnp.eye(6), jnp.zeros((1, 6))]) * h
     outs = jax.jit(jax.vmap(lambda a, f, m: steady_outputs(P, a, m, fuel_kg_s=f),
                             in_axes=(None, None, 0)))
     S_fd = []
     for a in ANGLES:
-        y_pm = np.asarray(outs(a, ctrl.table(a), pm))
-        y0 = np.asarray(steady_outputs(P, a, jnp.zeros(6), fuel_kg_s=ctrl.table(a)))
-        S_fd.append(((y_pm[:6] - y_pm[6:]) / (2 * h)).T / y0[:, None])
+        y_pm = np.asarray(outs(a, ctrl.table(a), pm))  # rows +h e_j, -h e_j, 0
+        S_fd.append(((y_pm[:6] - y_pm[6:12]) / (2 * h)).T / y_pm[12][:, None])
     S_fd = np.stack(S_fd)
     lap("steady signatures (AD + FD)", t)
 
@@ -135,7 +140,7 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/diff_diagnosis"
         sig = signature_matrix_trajectory(P, ctrl, thr, **kw)
         # the check: central differences of the outputs and residuals, evaluated by the
         # same compiled program at magnitudes ±h·e_j (no second compile)
-        at = [signature_matrix_trajectory(P, ctrl, thr, magnitudes=m, **kw) for m in pm]
+        at = [signature_matrix_trajectory(P, ctrl, thr, magnitudes=m, **kw) for m in pm[:12]]
         d_out = np.stack([(at[j].y_nominal - at[j + 6].y_nominal) / (2 * h)
                           for j in range(6)], -1) / np.asarray(sig.y_nominal)[:, :, None]
         d_res = np.stack([(at[j].residuals_nominal - at[j + 6].residuals_nominal) / (2 * h)
@@ -210,6 +215,22 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/diff_diagnosis"
                              "fresh_seed": True, "paper_magnitude": True})
         lap("onset estimation (fresh Table 4 seeds)", t)
 
+        # the start from the measured outputs (what real data would need), same seeds
+        t = time.perf_counter()
+        for s in seeds_t4[1:]:
+            thr, off, rec = record(jax.random.key(s), fdi.table4_faults(DT))
+            for name, k in fdi.TABLE4_ONSETS:
+                est = estimate_fault(P, ctrl, thr, rec.y_meas, name, (k - 0.5) * DT,
+                                     (k + 49.5) * DT, dt=DT, start="measured",
+                                     fuel_kg_s=rec.fuel_kg_s, settle=20)
+                true = mj.PAPER_MAGNITUDES[name]
+                rows.append({"kind": "measured", "seed": s, "fault": name, "true": true,
+                             "estimate": float(est.magnitude),
+                             "std": float(est.magnitude_std),
+                             "rel_error_pct": 100.0 * (float(est.magnitude) / true - 1),
+                             "fresh_seed": True, "paper_magnitude": True})
+        lap("measured start (fresh Table 4 seeds)", t)
+
     # ------------------------------------------------------------- summaries
     est_rows = [r for r in rows if r["kind"] in ("table4", "sweep")]
     per_fault = {}
@@ -249,6 +270,11 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/diff_diagnosis"
                        "sweep_magnitudes": sweep},
         "timings_s": timings,
     }
+    measured_rows = [r for r in rows if r["kind"] == "measured"]
+    if measured_rows:
+        metrics["estimation"]["measured_start"] = {
+            name: max(abs(r["rel_error_pct"]) for r in measured_rows if r["fault"] == name)
+            for name in mj.FAULT_NAMES}
     if onset_rows:
         metrics["estimation"]["onset"] = {
             "max_abs_onset_error_samples": max(abs(r["onset_error_samples"])
@@ -268,6 +294,7 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/diff_diagnosis"
              est_kind=np.array([r["kind"] for r in est_rows]))
     lap("figures", t)
     metrics["timings_s"]["total"] = time.perf_counter() - t_all
+    metrics["cpu_s"] = dict(cpu_times, total=time.process_time())
     with open(out / "metrics.json", "w") as fh:
         json.dump(metrics, fh, indent=1)
     log(_table(est_rows, per_fault, worst))
@@ -323,9 +350,11 @@ def _figure_signatures(path, S, T_out, T_res, fd_s, fd_o, fd_r, faults):
 def _figure_estimates(path, rows, faults, paper):
     from matplotlib.figure import Figure
 
-    fig = _canvas(Figure(figsize=(12, 7), layout="constrained"))
-    axes = fig.subplots(2, 3).ravel()
-    for ax, name in zip(axes, faults):
+    fig = _canvas(Figure(figsize=(15, 6.5), layout="constrained"))
+    axes = fig.subplots(2, len(faults), sharex=True,
+                        gridspec_kw={"height_ratios": [2, 1]})
+    for i, name in enumerate(faults):
+        top, bot = axes[0, i], axes[1, i]
         for kind, marker, colour in (("sweep", "o", "C0"), ("table4", "s", "C3")):
             rs = [r for r in rows if r["fault"] == name and r["kind"] == kind]
             if not rs:
@@ -333,17 +362,25 @@ def _figure_estimates(path, rows, faults, paper):
             x = np.array([r["true"] for r in rs])
             y = np.array([r["estimate"] for r in rs])
             e = np.array([r["std"] for r in rs])
-            ax.errorbar(x, y, yerr=e, fmt=marker, ms=4, color=colour, capsize=3,
-                        label="sweeps (fresh seeds)" if kind == "sweep" else "Table 4 sequence")
-        lim = 0.25
-        ax.plot([-lim, lim], [-lim, lim], "k:", lw=0.8)
-        ax.axvline(paper[name], color="0.7", lw=0.8)
-        ax.set_title(name)
-        ax.set_xlabel("true magnitude")
-        ax.set_ylabel("estimate (±1σ)")
-    axes[0].legend(fontsize=7)
-    fig.suptitle("Fault-size estimation: estimated vs true (error bars: σ̂²(JᵀJ)⁻¹; "
-                 "grey line: the paper's magnitude)")
+            label = "sweeps (fresh seeds)" if kind == "sweep" else "Table 4 sequence"
+            top.errorbar(x, y, yerr=e, fmt=marker, ms=4, color=colour, capsize=3,
+                         label=label)
+            # the error in % of |true|, ±1σ (the bars above are too small to see)
+            bot.errorbar(x, 100 * (y - x) / np.abs(x), yerr=100 * e / np.abs(x), fmt=marker,
+                         ms=4, color=colour, capsize=3)
+        top.plot([-0.25, 0.25], [-0.25, 0.25], "k:", lw=0.8)
+        for ax in (top, bot):
+            ax.axvline(paper[name], color="0.7", lw=0.8)
+        bot.axhline(0.0, color="k", lw=0.6)
+        bot.axhspan(-10, 10, color="C2", alpha=0.08)
+        bot.set_ylim(-3, 3)
+        top.set_title(name, fontsize=9)
+        bot.set_xlabel("true magnitude")
+    axes[0, 0].set_ylabel("estimate (±1σ)")
+    axes[1, 0].set_ylabel("error, % of |true| (±1σ)")
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle("Fault-size estimation: estimated vs true (σ from σ̂²(JᵀJ)⁻¹; grey: the "
+                 "paper's magnitude; target ±10 %)")
     fig.savefig(path, dpi=110)
 
 

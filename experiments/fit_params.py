@@ -223,12 +223,12 @@ def _figure(runs, labels, noise_levels, losses, path) -> Path:
             i += 1
     ax.axhline(100 * NOISE_FREE_TARGET, color="r", lw=0.8, ls="--", label="2 % target")
     ax.set_yscale("log")
-    ax.set_ylim(floor / 2, None)
+    ax.set_ylim(floor / 2, 1e4)  # headroom for the legend
     ax.set_xticks(x, labels, rotation=30)
     ax.set_ylabel("|estimate/truth − 1| [%]")
     ax.set_title(f"Recovery from ±20 % starts (black: 2 × std error; noise-free at the "
                  f"{floor:g} % floor)", fontsize=9)
-    ax.legend(fontsize=7, ncol=2)
+    ax.legend(fontsize=7, ncol=3, loc="upper left")
 
     ax = axes[0, 1]
     noisy = [n for n in noise_levels if n > 0]

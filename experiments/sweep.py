@@ -73,13 +73,12 @@ import hashlib
 import io
 import json
 import math
-import os
 import time
-import tomllib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomllib
 
 DEFAULT_NOISE = 0.002  # reproduce.Config.noise
 DEFAULT_PRBS_AMPLITUDE = 5e-5  # kg/s, mvem_jax's default PRBS on the fuel
@@ -258,9 +257,8 @@ def _schedule(t: dict, where: str):
 
 def parse_config(raw: dict, path: Path | None = None) -> SweepConfig:
     """Check a parsed TOML document and normalise it (named errors, module docstring)."""
-    from fdi._sweep import FaultAxis
-
     import mvem_jax as mj
+    from fdi._sweep import FaultAxis
 
     where = str(path) if path else "config"
     _check_keys(raw, TOP_KEYS, where)
@@ -411,7 +409,6 @@ def check_memory(chunk: int, samples: int, n_devices: int = 1, available: int | 
 def _train_meta(cfg: SweepConfig) -> dict:
     import mvem_jax as mj
 
-    from . import reproduce
 
     rc = _reproduce_config(cfg)
     return {"train": "reproduce", "quick": cfg.detector["quick"], "seed": cfg.detector["seed"],

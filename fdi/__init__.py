@@ -1,3 +1,4 @@
+# ruff: noqa: I001  (imports in pipeline order on purpose: this file is the table of contents)
 """fdi: data-driven fault detection and isolation on top of any input/output dataset.
 
 Read in pipeline order: scaling -> regressors -> RBF network (K-means centres,
@@ -95,6 +96,17 @@ from ._classifier import select_hidden as select_hidden
 from ._detector import Detector as Detector
 from ._detector import Diagnosis as Diagnosis
 from ._detector import diagnose as diagnose
+from ._detector_io import DetectorFormatError as DetectorFormatError
+from ._detector_io import DetectorNotFoundError as DetectorNotFoundError
+from ._detector_io import load_detector as load_detector
+from ._detector_io import save_detector as save_detector
+from ._sensitivity import TrajectorySignature as TrajectorySignature
+from ._sensitivity import signature_matrix_steady as signature_matrix_steady
+from ._sensitivity import signature_matrix_trajectory as signature_matrix_trajectory
+from ._sensitivity import steady_outputs as steady_outputs
+from ._estimate import FaultEstimate as FaultEstimate
+from ._estimate import estimate_fault as estimate_fault
+from ._estimate import replay_carries as replay_carries
 from ._scenarios import TABLE4_ONSETS as TABLE4_ONSETS
 from ._scenarios import ScenarioBatch as ScenarioBatch
 from ._scenarios import inputs_of as inputs_of

@@ -124,14 +124,25 @@ def rollout(params, controller, throttle, offset, active, carry0: LoopCarry, t0,
     return rec, last
 
 
-@eqx.filter_jit
 def simulate_record(params, controller, throttle, offset, active, t0, noise, key, *,
                     dt: float, integrator: mj.Integrator = mj.Integrator(),
                     options: mj.ModelOptions = mj.ModelOptions()) -> LoopRecord:
     """A whole closed-loop record from the default steady start (faults `active` (N, 6),
-    noise level `noise` (an array, 0 = off) with `key`): `simulate_closed_loop` in this
-    module's loop, with the carry before every sample. One compiled form serves every
-    record of the same length (pass `noise` as an array and always a key)."""
+    noise level `noise` (0 = off) with `key`): `simulate_closed_loop` in this module's
+    loop, with the carry before every sample.
+
+    One compiled form serves every record of the same length: the arrays are cast to
+    one strong dtype here (a weakly typed `jnp.full(n, 30.0)` would otherwise compile a
+    second copy) and a key is always needed (noise 0 with any key is noise-free)."""
+    dtype = jnp.result_type(params.p_a, throttle)
+    cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    return _simulate_record(params, controller, cast(throttle), cast(offset), cast(active),
+                            cast(t0), cast(noise), key, float(dt), integrator, options)
+
+
+@eqx.filter_jit
+def _simulate_record(params, controller, throttle, offset, active, t0, noise, key, dt,
+                     integrator, options):
     carry0 = initial_carry(params, controller, throttle[0], offset[0], active[0], options)
     rec, _ = rollout(params, controller, throttle, offset, active, carry0, t0, dt=dt,
                      integrator=integrator, options=options, noise=noise, key=key)

@@ -11,13 +11,16 @@ isolation logic ("a leak shows in AFR, temperature and pressure").
   (`_closed_loop_fwd`), and the Jacobian of the detector's residuals; each averaged over
   a window after the onset.
 
-Both take `method="fd"` to give central finite differences of the same function instead,
-which is how the tests and the experiment check the autodiff numbers.
+Both take `method="fd"` to give central finite differences of the same function instead.
+The tests check the autodiff numbers against central differences through the library's
+own `mj.steady_state` and `mj.simulate_closed_loop` + `fdi.diagnose`.
 
 Fault order `mj.FAULT_NAMES` (columns), outputs `mj.OUTPUT_NAMES` (rows). A magnitude is
 the signed fraction of `mj.FaultSet` (sensor ×(1 + f), leak f·ṁ_at, injector ×(1 + f)),
 so "per unit fault" means per 100 % fault; multiply a column by `mj.PAPER_MAGNITUDES`
-for the change at the paper's sizes (a linearisation: see the caveat on the leak below).
+for the change at the paper's sizes. That is a linearisation at f = 0: the injector and
+leak columns are curved (at 40° with the Table-2 fuel, the injector's −15 % moves the
+speed by −5.5 % where 0.15 × 0.32 predicts −4.7 %); sensor columns are exact.
 """
 
 from __future__ import annotations

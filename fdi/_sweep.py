@@ -1,13 +1,15 @@
 """Batch fault-scenario sweeps: a grid of scenarios run in fixed-shape, compiled chunks.
 
 The grid (fault × signed magnitude × onset × schedule × seed) is a pytree of arrays with
-one leading scenario axis (`ScenarioGrid`). Each chunk of it runs **one** jitted, vmapped
-call, `sweep_kernel`, that does for every scenario:
+one leading scenario axis (`ScenarioGrid`). Each chunk of it runs **one** jitted call,
+`sweep_kernel`, with no Python loop over scenarios:
 
-    closed-loop simulation (`run_scenario`: RAS/PRBS or staircase throttle, FF + PID,
-    the fault injected, sensor noise) -> `diagnose` (independent model, residuals,
-    bands, classifier, isolation) -> `scenario_metrics` (metrics.md) -> a per-sample
-    score for the ROC and its counts on a grid of band scales (`roc_counts`)
+    schedules and fault sets (vmapped, drawn exactly as `run_scenario` draws them) ->
+    the closed loop of the whole chunk (`mvem_jax`'s structure-of-arrays
+    `simulate_closed_loop_batch`, equal to `vmap(run_scenario)` to rounding; or that vmap
+    itself, `SweepSpec(rollout="vmap")`) -> vmapped `diagnose` (independent model,
+    residuals, bands, classifier, isolation) -> `scenario_metrics` (metrics.md) -> a
+    per-sample score for the ROC and its counts on a grid of band scales (`roc_counts`)
 
 and returns only small per-scenario results (`ScenarioResult`): no time series leave the
 device. Chunks are padded to a fixed size (a multiple of the local device count), so one
@@ -19,11 +21,12 @@ is not `ok` (solver failure, a stalled engine) or whose diagnosis is non-finite 
 it). Non-finite measurements are replaced by zeros before the detector sees them, so the
 detector's own finiteness checks (`eqx.error_if`) cannot abort the whole chunk.
 
-Sharding: the scenario axis of a chunk is laid out over the local devices with a
-`NamedSharding` on a 1-D `Mesh` (`axis_types=(AxisType.Auto,)`, performance.md point 4);
-XLA partitions the vmapped kernel along it (each device runs its slice; no communication).
-On a CPU, `XLA_FLAGS=--xla_force_host_platform_device_count=2` (set before importing
-jax) makes two host devices, i.e. both cores.
+Sharding: the scenario axis of a chunk is placed over the local devices with a
+`NamedSharding` on a 1-D `Mesh` (`axis_types=(AxisType.Auto,)`, performance.md point 4).
+The schedules and the scoring run per device under `shard_map`, the rollout shards itself
+(its own `shard_map`); scenarios never communicate. On a CPU,
+`XLA_FLAGS=--xla_force_host_platform_device_count=2` (set before importing jax) makes two
+host devices, i.e. both cores.
 
 Multi-process: with `jax.distributed` initialised, each process runs the chunks
 i with i % num_processes == process_id on its own local devices (`my_chunks`).
@@ -66,7 +69,6 @@ ROC_SCALES: tuple[float, ...] = (0.0, *(10.0 ** (k / 20.0) for k in range(-20, 4
 """Band scale factors α of the ROC grid: 0, 10^-1 … 10^2 (20 per decade, α = 1 exactly),
 ∞."""
 STAIRCASE_STEP_DEG = 5.0  # the paper's staircase (section 4.2): 5-deg steps
-_LEAK = mj.FAULT_NAMES.index("air_leak")
 
 
 # ------------------------------------------------------------------------------ the grid

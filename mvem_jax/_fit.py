@@ -16,9 +16,11 @@ measured outputs, recover a chosen subset of `EngineParams` by nonlinear least s
   `EngineState` components, window 0 included, so no steady start is assumed) is an
   extra unknown, and continuity (end of window j = start of window j+1) enters as
   penalty residuals of weight `continuity_weight`. The window states are initialised
-  from a first-pass rollout at the start parameters, with the measured components
-  (p_i, T_i, n, λ_s) overwritten by the data. Shorter horizons keep a bad start from
-  drifting far from the data, which makes the loss far less non-convex.
+  from a first pass (`simulate` at the start parameters), with the measured components
+  (p_i, T_i, n, λ_s) overwritten by the data. Short horizons keep a bad start from
+  drifting far from the data (the usual reason for multiple shooting: a less
+  non-convex loss); each window depends on θ and its own state only, so J is assembled
+  from per-window Jacobians (K + 7 tangents each), not K + 7·windows tangents.
 - **Solver.** Optimistix Levenberg–Marquardt (default) or Gauss–Newton on the residual
   vector, or any Optax transformation through `optx.OptaxMinimiser` on ½‖r‖².
 - **Report.** The Gauss–Newton Hessian J^T J at the solution in θ coordinates (for
@@ -27,13 +29,16 @@ measured outputs, recover a chosen subset of `EngineParams` by nonlinear least s
   eigenvalues and condition number, standard errors from σ²·(J^T J)^-1 with
   σ² = ‖r‖²/(m − n), correlations, and the relative error against a truth if given.
 
-Why a rollout of its own: `simulate` integrates each sample with `diffeqsolve` and
-Diffrax's default `RecursiveCheckpointAdjoint`, a `custom_vjp` that rejects forward-mode
-autodiff. Gauss–Newton wants J by forward mode (few columns, many rows), so the fast
-path here steps the same `FusedRK4` solver on the same `ODETerm(vector_field)` in a
-`lax.scan` (the sampled-data loop of `simulate`, minus faults and noise; it agrees with
-`simulate` to rounding, tests/test_fit.py checks 1e-10). `Integrator(method="accurate")`
-goes through `integrate_sample` (adaptive Tsit5) and reverse-mode Jacobians instead.
+Why a rollout of its own: the residual needs the *true* outputs of a healthy engine from
+a given state over a window, and Gauss–Newton wants J by forward mode (few columns, many
+rows). The rollout is `simulate`'s sampled-data loop minus faults and noise; per sample
+it takes the fast path's `FusedRK4` steps on the same `ODETerm(vector_field)` directly
+in a `lax.scan` (`stepper="steps"`, default) or calls `integrate_sample`
+(`stepper="diffeqsolve"`: one `diffeqsolve` per sample with `DirectAdjoint`). Both give
+the same J to 1e-14; the direct steps compile and run about twice as fast. Either agrees
+with `simulate` to rounding (tests/test_fit.py: normalised residual at the truth below
+1e-9). `Integrator(method="accurate")` goes through `integrate_sample` (adaptive Tsit5,
+checkpointed adjoint) with reverse-mode Jacobians.
 """
 
 from __future__ import annotations
@@ -66,6 +71,7 @@ from ._vector_field import vector_field
 
 LOSSES = ("multiple_shooting", "full")
 OPTIMIZERS = ("levenberg_marquardt", "gauss_newton")
+STEPPERS = ("steps", "diffeqsolve")
 INPUT_COLUMNS = ("time_s", "throttle_deg", "fuel_kg_s")
 OUTPUT_COLUMNS = ("speed_rpm", "pressure_bar", "temperature_k", "afr")
 REQUIRED_COLUMNS = INPUT_COLUMNS + OUTPUT_COLUMNS
@@ -124,9 +130,9 @@ def parse_names(names: str | Sequence[str], params: EngineParams | None = None
     return tuple(slots)
 
 
-def _get(params: EngineParams, slot: Slot):
-    v = getattr(params, slot.name)
-    return v if slot.index is None else v[slot.index]
+def _get(params: EngineParams, slot: Slot) -> float:
+    v = np.asarray(getattr(params, slot.name))
+    return float(v if slot.index is None else v[slot.index])
 
 
 def _values_for(slots, spec, what: str, params: EngineParams, strict: bool = True
@@ -348,12 +354,14 @@ def _unsquash0(lo, hi) -> np.ndarray:
 # --------------------------------------------------------------------------- rollout
 
 
-def _advance(params, y, t, inputs, dt: float, integrator: Integrator, options):
+def _advance(params, y, t, inputs, dt: float, integrator: Integrator, options,
+             stepper: str = "steps"):
     args = (params, inputs, jnp.zeros(N_FAULTS, jnp.result_type(t)), options)
-    if integrator.method == "accurate":
+    if integrator.method == "accurate" or stepper == "diffeqsolve":
         return integrate_sample(vector_field, t, dt, y, args, integrator)[0]
-    # integrate_sample's fast path without diffeqsolve's loop (forward-mode friendly):
-    # the same solver step, the same n equal sub-steps.
+    # integrate_sample's fast path without diffeqsolve's loop: the same solver step, the
+    # same n equal sub-steps, the same numbers to rounding (about 2× quicker to compile
+    # and to run, forward or reverse).
     n = integrator.substeps(dt)
     h = dt / n
     term, solver = dfx.ODETerm(vector_field), FusedRK4()
@@ -367,8 +375,10 @@ def _advance(params, y, t, inputs, dt: float, integrator: Integrator, options):
 
 def rollout(params: EngineParams, y0: EngineState, throttle, fuel, u_prev: Inputs, t0,
             dt: float, integrator: Integrator = Integrator(),
-            options: ModelOptions = ModelOptions()):
+            options: ModelOptions = ModelOptions(), stepper: str = "steps"):
     """Healthy, noise-free open-loop rollout: `simulate`'s loop (see the module note).
+    `stepper`: `"steps"` (the fast path's solver steps in a scan) or `"diffeqsolve"`
+    (`integrate_sample` per sample, as `simulate`).
 
     **Returns:** `(outputs (n, 4), states (EngineState of (n,)), state after the last
     sample)`; row k is the true output at t_k, computed like `simulate`'s `y_true`
@@ -381,7 +391,8 @@ def rollout(params: EngineParams, y0: EngineState, throttle, fuel, u_prev: Input
         t, a, f = xs
         out = true_outputs(params, y, u_before, active, options)
         inputs = Inputs(a, f)
-        return (_advance(params, y, t, inputs, dt, integrator, options), inputs), (out, y)
+        y_next = _advance(params, y, t, inputs, dt, integrator, options, stepper)
+        return (y_next, inputs), (out, y)
 
     (y_end, _), (outs, states) = jax.lax.scan(body, (y0, u_prev), (times, throttle, fuel))
     return outs, states, y_end
@@ -447,6 +458,7 @@ class FitProblem(eqx.Module):
     dt: float = eqx.field(static=True)
     integrator: Integrator = eqx.field(static=True)
     options: ModelOptions = eqx.field(static=True)
+    stepper: str = eqx.field(static=True, default="steps")
 
     @property
     def n_params(self) -> int:
@@ -478,7 +490,8 @@ class FitProblem(eqx.Module):
             y0 = _guarded_steady_state(params, self.throttle[0], self.fuel[0], self.options)
             u_prev = Inputs(self.throttle[0], self.fuel[0])
             outs, _, _ = rollout(params, y0, self.throttle, self.fuel, u_prev,
-                                 self.t0, self.dt, self.integrator, self.options)
+                                 self.t0, self.dt, self.integrator, self.options,
+                                 self.stepper)
             return ((outs - self.y_meas) * norm).reshape(-1)
         r_obs, ends = jax.vmap(self._window, in_axes=(None, 0, *[0] * 8))(
             theta, s.reshape(self.n_windows, len(STATE_NAMES)), *self._window_data())
@@ -503,7 +516,7 @@ class FitProblem(eqx.Module):
         x = guess_j + self.state_scale * s_j
         outs, _, y_end = rollout(params, _unstack_state(x), thr, fuel,
                                  Inputs(prev_thr, prev_fuel), t, self.dt, self.integrator,
-                                 self.options)
+                                 self.options, self.stepper)
         r = (outs - y_meas) * (self.weights / self.scale) * mask[:, None]
         return r.reshape(-1), _stack_state(y_end)
 
@@ -532,12 +545,15 @@ def make_fit_problem(
     integrator: Integrator = Integrator(),
     options: ModelOptions = ModelOptions(),
     continuity_weight: float = 10.0,
+    stepper: str = "steps",
 ) -> FitProblem:
     """Validate the inputs and build the `FitProblem` (arguments as `fit_parameters`)."""
     if loss not in LOSSES:
         raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
     if not isinstance(integrator, Integrator):
         raise ValueError("integrator must be an mvem_jax.Integrator")
+    if stepper not in STEPPERS:
+        raise ValueError(f"stepper must be one of {STEPPERS}, got {stepper!r}")
     base = EngineParams() if params is None else params
     slots = parse_names(names, base)
     d = _prepare_data(data)
@@ -593,7 +609,8 @@ def make_fit_problem(
         state_scale=jnp.ones(len(STATE_NAMES), dtype),
         continuity_weight=jnp.asarray(continuity_weight, dtype),
         t0=jnp.asarray(d["time_s"][0], dtype), slots=slots, loss=loss, window=window,
-        n_windows=nw, n_samples=n, dt=d["dt"], integrator=integrator, options=options)
+        n_windows=nw, n_samples=n, dt=d["dt"], integrator=integrator, options=options,
+        stepper=stepper)
     if loss == "multiple_shooting":
         guess, state_scale = _window_guess(problem, d, y_meas)
         problem = eqx.tree_at(lambda p: (p.state_guess, p.state_scale), problem,
@@ -875,6 +892,7 @@ def fit_parameters(
     integrator: Integrator = Integrator(),
     options: ModelOptions = ModelOptions(),
     continuity_weight: float = 10.0,
+    stepper: str = "steps",
     rtol: float = 1e-8,
     atol: float = 1e-10,
 ) -> FitResult:
@@ -902,6 +920,8 @@ def fit_parameters(
     - `params`: the parameters that are not fitted (default `EngineParams()`).
     - `integrator`, `options`: the model set-up (use the data's own).
     - `continuity_weight`: weight of the multiple-shooting continuity residuals.
+    - `stepper`: fast path only: `"steps"` (default; the solver's steps in a scan) or
+      `"diffeqsolve"` (`integrate_sample`, DirectAdjoint); same numbers, see the module.
     - `rtol`, `atol`: the solver's termination tolerances.
 
     **Returns:** a `FitResult`. **Raises:** `ValueError` for bad input (unknown names,
@@ -913,7 +933,7 @@ def fit_parameters(
     problem = make_fit_problem(data, names, params=params, start=start, loss=loss,
                                window=window, bounds=bounds, weights=weights,
                                integrator=integrator, options=options,
-                               continuity_weight=continuity_weight)
+                               continuity_weight=continuity_weight, stepper=stepper)
     truth_v = None if truth is None else _values_for(problem.slots, truth, "truth",
                                                      problem.base, strict=False)
     jac_mode = "bwd" if integrator.method == "accurate" else "fwd"

@@ -13,7 +13,8 @@ from experiments import _numpy_mvem as nm
 from experiments import bench
 
 ROW_KEYS = {"batch", "dtype", "devices", "samples_per_s", "solver_steps_per_s", "compile_s",
-            "run_s", "run_median_s", "implementation", "rk4_steps_per_sample"}
+            "run_s", "run_median_s", "implementation", "rk4_steps_per_sample",
+            "samples_per_cpu_s"}
 
 
 def test_numpy_transcription_matches_the_library_vector_field():

@@ -134,3 +134,19 @@ def test_named_errors(data, replay):
     # a temperature-sensor fault is invisible with the temperature output weighted out
     with pytest.raises(ValueError, match="leaves no trace"):
         call("temperature_sensor", ONSET, END, weights=[1, 1, 0, 1])
+
+
+# ------------------------------------------------------------------------ experiment
+
+
+@pytest.mark.slow
+def test_diff_diagnosis_experiment_quick(tmp_path):
+    from experiments.diff_diagnosis import main
+
+    m = main(quick=True, out_dir=tmp_path, verbose=False)
+    assert m["estimation"]["target_met"]
+    assert m["estimation"]["worst_rel_error_pct_paper_fresh"] < 10.0
+    for sig in m["signatures"].values():
+        assert max(sig["fd_max_abs_error"].values()) < 1e-6
+    for name in ("signatures.png", "estimates.png", "metrics.json", "numbers.npz"):
+        assert (tmp_path / name).is_file()

@@ -234,3 +234,34 @@ def test_optax_and_accurate_paths(record):
     res = fit_parameters(record, ["tau_f"], start=start, truth=TRUTH, loss="full",
                          params=base, integrator=mj.Integrator(method="accurate"))
     assert abs(res.rel_error[0]) < 1e-3, res.table()  # data: RK4 at 10 steps/sample
+
+
+@pytest.mark.slow
+def test_experiment_quick(tmp_path):
+    """`experiments/fit_params.py` in quick mode: its numbers, its files."""
+    from experiments.fit_params import main
+
+    out = main(quick=True, out_dir=tmp_path)
+    assert out["summary"]["noise_free_within_2pct"] == {"multiple_shooting": True}
+    clean = out["summary"]["multiple_shooting@0.0"]
+    assert clean["success"] and clean["max_abs_rel_error"] < 1e-6
+    noisy = out["summary"]["multiple_shooting@0.005"]
+    assert noisy["success"] and noisy["max_abs_rel_error"] < 0.05  # ≈ 2–3 σ at worst
+    assert (tmp_path / "fit_params.json").exists() and (tmp_path / "fit_params.png").exists()
+
+
+@pytest.mark.slow
+def test_diffeqsolve_stepper_gives_the_same_jacobian(record):
+    """The default direct solver steps and one `diffeqsolve` per sample (DirectAdjoint,
+    forward mode through Diffrax) are the same computation."""
+    theta = jnp.array([-0.12, 0.2, -0.1, 0.17])
+    for loss in ("full", "multiple_shooting"):
+        got = []
+        for stepper in ("steps", "diffeqsolve"):
+            problem = make_fit_problem(record, NAMES, start=START, loss=loss,
+                                       integrator=INTEGRATOR, stepper=stepper)
+            s = jnp.zeros(problem.n_windows * 7 if loss == "multiple_shooting" else 0)
+            got.append(residual_jacobian(problem, theta, s))
+        (r0, j0), (r1, j1) = got
+        np.testing.assert_allclose(r1, r0, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(j1, j0, rtol=0, atol=1e-11 * float(jnp.max(jnp.abs(j0))))

@@ -438,6 +438,30 @@ def test_consecutive_score_is_band_exceedance_held():
         np.testing.assert_array_equal(s > 2.0, alarm(e, scaled, n))
 
 
+def test_grid_order_padding_and_staircase():
+    from fdi import _sweep
+
+    spec = _sweep.SweepSpec(n_samples=100, dt=0.1, warmup=10)
+    faults = [_sweep.FaultAxis("air_leak", (0.0, 0.1), (2.0, 3.0), 0.5),
+              _sweep.FaultAxis("injector", (-0.2,), (4.0,), math.inf)]
+    grid = _sweep.make_grid(faults, [_sweep.ScheduleAxis(), _sweep.ScheduleAxis(
+        kind="prbs", amplitude_kg_s=5e-5)], 3, spec)
+    assert grid.size == (2 * 2 + 1) * 2 * 3
+    assert grid.seed[:6].tolist() == [0, 1, 2, 0, 1, 2]  # seed fastest, then schedule
+    assert grid.schedule_id[:6].tolist() == [0, 0, 0, 1, 1, 1]
+    assert grid.amplitude[:6].tolist() == [0.0] * 3 + [5e-5] * 3
+    assert (grid.k_on[0], grid.k_off[0]) == (20, 25)
+    assert (grid.k_on[-1], grid.k_off[-1]) == (40, 100)  # inf: to the end of the run
+    chunk, n_real = _sweep.pad_chunk(grid, 24, 8)
+    assert n_real == 6 and chunk.valid.tolist() == [True] * 6 + [False] * 2
+    assert chunk.seed[-1] == grid.seed[-1]
+    assert _sweep.padded_chunk_size(5, 2) == 6 and _sweep.padded_chunk_size(5, 2, 3) == 6
+    assert _sweep.my_chunks(5, 1, 2) == [1, 3]
+    st = np.asarray(_sweep._staircase(40, jnp.asarray(20.0), jnp.asarray(35.0), 5,
+                                      jnp.float64))
+    assert st[::5].tolist() == [20.0, 25.0, 30.0, 35.0, 30.0, 25.0, 20.0, 25.0]
+
+
 # ------------------------------------------------------------------------------ detector io
 
 
