@@ -108,6 +108,13 @@ def _model(dtype):
     return cast(P), cast(C)
 
 
+def _integrator(steps_per_second: int | None):
+    import mvem_jax as mj
+
+    return mj.Integrator() if steps_per_second is None else mj.Integrator(
+        steps_per_second=int(steps_per_second))
+
+
 def _time(fn, args, repeats: int, cpu_times: list | None = None):
     """(lower_s, compile_s, first_run_s, [run_s...], outputs) with block_until_ready.
 
@@ -136,7 +143,7 @@ def _time(fn, args, repeats: int, cpu_times: list | None = None):
 
 
 def rollout_rows(batches, dtypes, n_samples, repeats, devices: int, seed: int,
-                 vmap_batches=()) -> list[dict]:
+                 vmap_batches=(), steps_per_second: int | None = None) -> list[dict]:
     """Throughput rows on `devices` local devices (must exist in this process)."""
     jax = _jax_setup()
     import jax.numpy as jnp
@@ -151,7 +158,8 @@ def rollout_rows(batches, dtypes, n_samples, repeats, devices: int, seed: int,
         mesh = jax.make_mesh((devices,), ("batch",),
                              axis_types=(jax.sharding.AxisType.Auto,),
                              devices=jax.devices()[:devices])
-    n_sub = mj.Integrator().substeps(DT)
+    integrator = _integrator(steps_per_second)
+    n_sub = integrator.substeps(DT)
     rows = []
     for dtype_name in dtypes:
         dtype = jnp.dtype(dtype_name)
@@ -162,13 +170,15 @@ def rollout_rows(batches, dtypes, n_samples, repeats, devices: int, seed: int,
                 if impl == "batched_soa":
                     def fn(th, off, faults):
                         tr = simulate_closed_loop_batch(P, C, th, fuel_offset_kg_s=off,
-                                                        faults=faults, dt=DT, mesh=mesh)
+                                                        faults=faults, dt=DT, mesh=mesh,
+                                                        integrator=integrator)
                         return tr.y_meas, tr.y_true, tr.fuel_kg_s, tr.ok
                     args = (th, off, faults)
                 else:
                     def one(th, off, faults):
                         tr = mj.simulate_closed_loop(P, C, th, fuel_offset_kg_s=off,
-                                                     faults=faults, dt=DT)
+                                                     faults=faults, dt=DT,
+                                                     integrator=integrator)
                         return tr.y_meas, tr.y_true, tr.fuel_kg_s, tr.ok
                     fn = jax.vmap(one)
                     args = (th, off, faults)
@@ -227,7 +237,8 @@ def _rollout_subprocess(cfg: dict, devices: int) -> tuple[list[dict], dict]:
 
 def _worker(cfg: dict) -> None:
     rows = rollout_rows(cfg["batches"], cfg["dtypes"], cfg["samples"], cfg["repeats"],
-                        cfg["devices"], cfg["seed"], cfg.get("vmap_batches", ()))
+                        cfg["devices"], cfg["seed"], cfg.get("vmap_batches", ()),
+                        cfg.get("steps_per_second"))
     print("BENCH_WORKER_JSON " + json.dumps({"rows": rows, "peak_memory": _peak_memory()}),
           flush=True)
 
@@ -236,28 +247,30 @@ def _worker(cfg: dict) -> None:
 
 
 def baselines(n_scipy_scenarios, n_scipy_samples, numpy_batch, numpy_samples, seed,
-              reference_batch=1024, reference_samples=N_SAMPLES) -> tuple[dict, object]:
+              reference_batch=1024, reference_samples=N_SAMPLES,
+              steps_per_second: int | None = None) -> tuple[dict, object]:
     """SciPy per-sample and NumPy fixed-step RK4 on the same model and scenarios (healthy
     engine, PRBS-excited RAS schedules). Also returns the JAX float64 rollout of those
     scenarios (the accuracy check reuses it)."""
     jax = _jax_setup()
-    import mvem_jax as mj
     from mvem_jax._batched import simulate_closed_loop_batch
 
     from . import _numpy_mvem as nm
 
     P, C = _model(np.float64)
-    n_sub = mj.Integrator().substeps(DT)
+    integrator = _integrator(steps_per_second)
+    n_sub = integrator.substeps(DT)
     n = max(n_scipy_samples, numpy_samples)
     b = max(n_scipy_scenarios, numpy_batch)
     th, off, _ = _scenarios(b, n, seed, np.float64)
     # Healthy engine (the NumPy model has no faults); the JAX run gives the initial
     # steady states and the outputs to compare with.
-    tr = simulate_closed_loop_batch(P, C, th, fuel_offset_kg_s=off, dt=DT, record="full")
+    tr = simulate_closed_loop_batch(P, C, th, fuel_offset_kg_s=off, dt=DT, record="full",
+                                    integrator=integrator)
     y0 = np.stack([np.asarray(leaf[:, 0]) for leaf in jax.tree.leaves(tr.state)])
     ref = np.asarray(tr.y_meas)
     table = (np.asarray(C.table.angles_deg), np.asarray(C.table.fuel_kg_s))
-    jax_run = (th, off, tr)
+    jax_run = (th, off, tr, integrator)
     th, off = np.asarray(th), np.asarray(off)
     gains = tuple(float(getattr(C.gains, g)) for g in ("kp", "ti", "td"))
 
@@ -321,7 +334,7 @@ def accuracy(n_scenarios, n_samples, jax_run) -> dict:
     import mvem_jax as mj
     from mvem_jax._batched import simulate_closed_loop_batch
 
-    th, off, tr64 = jax_run
+    th, off, tr64, integrator = jax_run
     th, off = th[:n_scenarios, :n_samples], off[:n_scenarios, :n_samples]
     P, C = _model(np.float64)
     t0 = time.perf_counter()
@@ -331,10 +344,12 @@ def accuracy(n_scenarios, n_samples, jax_run) -> dict:
     acc_s = time.perf_counter() - t0
     res = {"scenarios": n_scenarios, "samples": n_samples, "reference": "mj.ACCURATE "
            "(adaptive Tsit5, rtol 1e-9, atol 1e-11)", "reference_wall_s": acc_s,
-           "contract": 1e-3, "reference_ok": bool(np.all(np.asarray(acc.ok)))}
+           "contract": 1e-3, "reference_ok": bool(np.all(np.asarray(acc.ok))),
+           "rk4_steps_per_sample": integrator.substeps(DT)}
     P32, C32 = _model(np.float32)
     f32 = lambda x: jax.numpy.asarray(x, np.float32)
-    tr32 = simulate_closed_loop_batch(P32, C32, f32(th), fuel_offset_kg_s=f32(off), dt=DT)
+    tr32 = simulate_closed_loop_batch(P32, C32, f32(th), fuel_offset_kg_s=f32(off), dt=DT,
+                                      integrator=integrator)
     runs = {"float32": (tr32, slice(None)), "float64": (tr64, slice(0, n_samples))}
     for dtype, (tr, cut) in runs.items():
         errs = {}
@@ -392,7 +407,7 @@ def grad_epoch(repeats, seed, jax_run, mvem=True) -> dict:
     import mvem_jax as mj
 
     P, C = _model(np.float64)
-    th, off, tr = jax_run
+    th, off, tr, _ = jax_run
     th, off = th[0], off[0]
     n_samples = int(th.shape[0])
 
@@ -652,20 +667,23 @@ def _plot(res, path: Path) -> None:
 
 def main(*, quick: bool = False, seed: int = 0, out_dir: str | Path = "results/bench",
          out: str | Path | None = None, batches=None, samples: int | None = None,
-         devices=None) -> dict:
+         devices=None, steps_per_second: int | None = None) -> dict:
     """Run the benchmark suite; write JSON, Markdown and PNG; return the dict.
 
     **Arguments:**
     - `quick`: tiny batches and samples, one device, for smoke tests (< 30 s idle).
     - `seed`: scenario seed. `out_dir`/`out`: where to write (`out` wins: FILE.json).
     - `batches`, `samples`, `devices`: override the rollout grid.
+    - `steps_per_second`: RK4 steps per simulated second for every JAX and NumPy run
+      (default: the library's `Integrator()` default).
     """
     jax = _jax_setup()
     load_before = _load()
     t_start = time.perf_counter()
     if quick:
         cfg = dict(batches=list(batches or (4,)), dtypes=list(DTYPES),
-                   samples=samples or 20, repeats=3, seed=seed, vmap_batches=[])
+                   samples=samples or 20, repeats=3, seed=seed, vmap_batches=[],
+                   steps_per_second=steps_per_second)
         devices = tuple(devices or (1,))
         scipy_cfg = (1, 40, 8, 5)
         acc_cfg = None  # the adaptive reference compiles in ~10 s; tests/test_batched.py
@@ -674,7 +692,7 @@ def main(*, quick: bool = False, seed: int = 0, out_dir: str | Path = "results/b
     else:
         cfg = dict(batches=list(batches or BATCHES), dtypes=list(DTYPES),
                    samples=samples or N_SAMPLES, repeats=5, seed=seed,
-                   vmap_batches=list(VMAP_BATCHES))
+                   vmap_batches=list(VMAP_BATCHES), steps_per_second=steps_per_second)
         devices = tuple(devices or DEVICES)
         scipy_cfg = (2, 2070, 1024, 20)
         acc_cfg = (2, 2070)
@@ -686,7 +704,8 @@ def main(*, quick: bool = False, seed: int = 0, out_dir: str | Path = "results/b
         print(f"rollout on {dev} device(s)", flush=True)
         if dev == 1 and jax.device_count() >= 1 and not os.environ.get("MVEM_BENCH_SUBPROC"):
             rows += rollout_rows(cfg["batches"], cfg["dtypes"], cfg["samples"],
-                                 cfg["repeats"], 1, seed, cfg["vmap_batches"])
+                                 cfg["repeats"], 1, seed, cfg["vmap_batches"],
+                                 steps_per_second)
         else:
             r, worker_mem[str(dev)] = _rollout_subprocess(cfg, dev)
             rows += r
@@ -699,7 +718,8 @@ def main(*, quick: bool = False, seed: int = 0, out_dir: str | Path = "results/b
         sections[name] = time.perf_counter() - t
         return r
 
-    base, jax_run = timed("baselines", baselines, *scipy_cfg, seed)
+    base, jax_run = timed("baselines", baselines, *scipy_cfg, seed,
+                          steps_per_second=steps_per_second)
     acc = ({"skipped": "quick mode (tests/test_batched.py checks the contract)"}
            if acc_cfg is None else timed("accuracy", accuracy, *acc_cfg, jax_run))
     rls = timed("rls", rls_timings, *rls_cfg, seed)
@@ -736,6 +756,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="comma-separated batch sizes (default 1,64,1024,8192)")
     p.add_argument("--samples", type=int, default=None, help="samples per scenario")
     p.add_argument("--devices", default=None, help="comma-separated device counts (1,2)")
+    p.add_argument("--steps-per-second", type=int, default=None,
+                   help="RK4 steps per simulated second (default: the library's, 300)")
     p.set_defaults(func=cmd_bench)
     return p
 
@@ -743,7 +765,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def cmd_bench(args) -> int:
     split = lambda s: None if s is None else tuple(int(x) for x in s.split(","))
     main(quick=args.quick, seed=args.seed, out=args.out, batches=split(args.batches),
-         samples=args.samples, devices=split(args.devices))
+         samples=args.samples, devices=split(args.devices),
+         steps_per_second=args.steps_per_second)
     return 0
 
 

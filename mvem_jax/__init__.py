@@ -56,6 +56,8 @@ from ._closed_loop import Controller as Controller
 from ._closed_loop import default_controller as default_controller
 from ._closed_loop import simulate_closed_loop as simulate_closed_loop
 from ._batched import simulate_closed_loop_batch as simulate_closed_loop_batch
+from ._fit import FitResult as FitResult
+from ._fit import fit_parameters as fit_parameters
 from ._io import atomic_write as atomic_write
 from ._io import read_dataset as read_dataset
 from ._io import read_inputs_csv as read_inputs_csv

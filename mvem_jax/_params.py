@@ -14,8 +14,15 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 
+def _as_float(x):
+    """A strongly typed float array (default float dtype), so default and replaced
+    parameters share one compiled function."""
+    x = jnp.asarray(x)
+    return x.astype(x.dtype if jnp.issubdtype(x.dtype, jnp.floating) else float)
+
+
 def _f(value: float):
-    return eqx.field(default=value, converter=jnp.asarray)
+    return eqx.field(default=value, converter=_as_float)
 
 
 class EngineParams(eqx.Module):
@@ -83,23 +90,23 @@ class EngineParams(eqx.Module):
     I_ac: Float[Array, ""] = _f(0.48)
     k_b: Float[Array, ""] = _f(0.470)
     eta_lam: Float[Array, "3"] = eqx.field(
-        default=(-0.0171, 1.741, -0.745), converter=jnp.asarray
+        default=(-0.0171, 1.741, -0.745), converter=_as_float
     )
-    eta_n: Float[Array, "3"] = eqx.field(default=(0.558, 0.392, 0.36), converter=jnp.asarray)
+    eta_n: Float[Array, "3"] = eqx.field(default=(0.558, 0.392, 0.36), converter=_as_float)
     eta_n_offset: Float[Array, ""] = _f(-0.015)
-    eta_p: Float[Array, "3"] = eqx.field(default=(0.827, 0.528, -0.392), converter=jnp.asarray)
+    eta_p: Float[Array, "3"] = eqx.field(default=(0.827, 0.528, -0.392), converter=_as_float)
     d_theta_deg: Float[Array, ""] = _f(0.0)
     sigma_mbt_deg: Float[Array, ""] = _f(27.5)
     friction: Float[Array, "3"] = eqx.field(
-        default=(1.673, 0.272, 0.0135), converter=jnp.asarray
+        default=(1.673, 0.272, 0.0135), converter=_as_float
     )
-    pumping: Float[Array, "2"] = eqx.field(default=(0.206, -0.969), converter=jnp.asarray)
-    x_film: Float[Array, "2"] = eqx.field(default=(0.1, 0.00889), converter=jnp.asarray)
+    pumping: Float[Array, "2"] = eqx.field(default=(0.206, -0.969), converter=_as_float)
+    x_film: Float[Array, "2"] = eqx.field(default=(0.1, 0.00889), converter=_as_float)
     tau_f: Float[Array, ""] = _f(0.263)
     L_th: Float[Array, ""] = _f(14.67)
     tau_ego: Float[Array, ""] = _f(0.020)
     exhaust_delay: Float[Array, "2"] = eqx.field(
-        default=(500.0 * 120.0 / 720.0, 0.042), converter=jnp.asarray
+        default=(500.0 * 120.0 / 720.0, 0.042), converter=_as_float
     )
 
     @property
