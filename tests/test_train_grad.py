@@ -8,45 +8,14 @@ import numpy as np
 import optax
 import pytest
 
+from synthetic_system import _ras, dataset, simulate  # noqa: F401
+
 from fdi import fit_narx_rls, init_narx, predict_independent, simulation_loss, train_narx_grad
 from fdi._train_grad import _loss, _setup
 
 # ---------------------------------------------------------------------------------------
 # the same synthetic 2-input 2-output system as test_narx.py
 # ---------------------------------------------------------------------------------------
-
-
-def _ras(n, rng, hold=(10, 40), channels=2):
-    out = np.empty((n, channels))
-    for c in range(channels):
-        k = 0
-        while k < n:
-            h = int(rng.integers(*hold))
-            out[k : k + h, c] = rng.uniform(0.0, 1.0)
-            k += h
-    return out
-
-
-def simulate(u):
-    n = u.shape[0]
-    y = np.empty((n, 2))
-    y[:2] = [1.0, 1.0]
-    for k in range(2, n):
-        y1, y2 = y[k - 1]
-        y[k, 0] = (
-            1.2 * y1
-            - 0.4 * y[k - 2, 0]
-            + 0.2 * np.tanh(3 * (u[k - 1, 0] - 0.5))
-            + 0.1 * u[k - 1, 1] * y2
-            + 0.2
-        )
-        y[k, 1] = 0.8 * y2 + 0.1 * y1**2 / (1 + y1) + 0.15 * u[k - 1, 1] + 0.05
-    return y
-
-
-def dataset(n, seed):
-    u = _ras(n, np.random.default_rng(seed))
-    return u, simulate(u)
 
 
 def scaled_mae(model, u, y):
