@@ -657,8 +657,7 @@ def _plot(res, path: Path) -> None:
     ax.set_ylabel("scenario-samples / s")
     ax.set_title("closed-loop rollout throughput")
     ax.legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
 
 
