@@ -460,7 +460,7 @@ def _mvem_grad(loss, kp, n_samples, repeats) -> dict:
     g_low, g_comp, g_first, g_runs, _ = _time(jax.grad(loss), (kp,), repeats)
     return {
         "what": "d mean((AFR - 14.7)^2) / d K_p through simulate_closed_loop (fast path, "
-                "30 RK4 steps per sample, reverse mode), one scenario",
+                "default RK4 steps per sample, reverse mode), one scenario",
         "samples": n_samples, "forward_run_s": min(f_runs), "grad_run_s": min(g_runs),
         "ratio": min(g_runs) / min(f_runs), "forward_compile_s": f_low + f_comp,
         "grad_compile_s": g_low + g_comp}

@@ -303,8 +303,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     f.add_argument("--max-steps", type=int, default=100)
     f.add_argument("--start", action="append", metavar="NAME=VALUE", default=[],
                    help="start value (repeatable; default the nominal parameters)")
-    f.add_argument("--steps-per-second", type=int, default=300,
-                   help="RK4 steps per simulated second (use the data's own; default 300)")
+    f.add_argument("--steps-per-second", type=int, default=400,
+                   help="RK4 steps per simulated second (use the data's own; default 400, "
+                        "the library default)")
     f.set_defaults(func=cmd_fit)
     return f
 

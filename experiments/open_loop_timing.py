@@ -34,7 +34,6 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/open_loop_timin
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
     import numpy as np
 
     import mvem_jax as mj

@@ -12,7 +12,7 @@ from ._params import replace_params as replace_params
 from ._state import EngineState as EngineState
 from ._state import Inputs as Inputs
 from ._state import ModelOptions as ModelOptions
-from . import _submodels as submodels  # noqa: E402  (one function per physical term)
+from . import _submodels as submodels  # noqa: F401  (one function per physical term)
 from ._vector_field import Flows as Flows
 from ._vector_field import flows as flows
 from ._vector_field import vector_field as vector_field

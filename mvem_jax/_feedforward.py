@@ -38,8 +38,8 @@ class FeedForwardTable(eqx.Module):
     - `fuel_kg_s` [kg/s] (M,): the fuel command at each angle.
     """
 
-    angles_deg: Float[Array, "M"] = eqx.field(converter=jnp.asarray)
-    fuel_kg_s: Float[Array, "M"] = eqx.field(converter=jnp.asarray)
+    angles_deg: Float[Array, " M"] = eqx.field(converter=jnp.asarray)
+    fuel_kg_s: Float[Array, " M"] = eqx.field(converter=jnp.asarray)
 
     def __check_init__(self):
         a = self.angles_deg
@@ -50,7 +50,7 @@ class FeedForwardTable(eqx.Module):
             raise ValueError("FeedForwardTable: angles_deg must be strictly increasing")
 
     @property
-    def gain(self) -> Float[Array, "M"]:
+    def gain(self) -> Float[Array, " M"]:
         """The gain k of the paper's eq. 7, ṁ_fi = k·α [kg/s per deg]."""
         return self.fuel_kg_s / self.angles_deg
 

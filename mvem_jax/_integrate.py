@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 METHODS = ("fast", "accurate")
-DEFAULT_STEPS_PER_SECOND = 300  # 30 RK4 steps per 0.1-s sample (mvem.md section 11)
+DEFAULT_STEPS_PER_SECOND = 400  # 40 RK4 steps per 0.1-s sample: see `Integrator`
 
 
 class FusedRK4(dfx.AbstractSolver):
@@ -66,8 +66,10 @@ class Integrator(eqx.Module):
     **Fields:**
     - `method`: `"fast"` (fixed-step fused RK4) or `"accurate"` (adaptive Tsit5).
     - `steps_per_second`: fast path: RK4 steps per second of simulated time (the step
-      count per sample is ceil(dt·steps_per_second)); the default 300 gives 30 steps per
-      0.1-s sample, within 1e-3 of the reference everywhere in 20–60°; 600 gives 1e-4.
+      count per sample is ceil(dt·steps_per_second)). The default 400 (40 steps per 0.1-s
+      sample) keeps the accuracy contract of mvem.md section 11 (1e-3 of the adaptive
+      reference on every output) also right after one-sample throttle jumps of ~35°
+      (measured 5.3e-5; with 30 steps such a jump gave 1.05e-3), and 600 gives ~6e-6.
     - `rtol`, `atol`: accurate path tolerances.
     - `max_steps`: accurate path: the most steps in one sample interval.
     """

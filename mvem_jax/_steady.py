@@ -82,6 +82,9 @@ def steady_state(
         afr = jnp.asarray(check_range(afr, "afr", 0.0, None, lo_open=True), dtype)
     if active is None:
         active = jnp.zeros(N_FAULTS, dtype)
+    if dtype != jnp.float64:
+        # float32 cannot meet float64 tolerances: Newton would never report success
+        rtol, atol = max(rtol, 1e-5), max(atol, 1e-4)
     out, result = _steady_core(params, throttle_deg, fuel_kg_s, afr, active, options,
                                rtol, atol, max_steps)
     ok = out.success

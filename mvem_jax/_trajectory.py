@@ -28,14 +28,14 @@ class Trajectory(eqx.Module):
     - `ok` () bool: every solve succeeded and every value is finite.
     """
 
-    time_s: Float[Array, "N"]
-    throttle_deg: Float[Array, "N"]
-    fuel_kg_s: Float[Array, "N"]
+    time_s: Float[Array, " N"]
+    throttle_deg: Float[Array, " N"]
+    fuel_kg_s: Float[Array, " N"]
     y_meas: Float[Array, "N 4"]
     y_true: Float[Array, "N 4"]
-    afr_instant: Float[Array, "N"]
+    afr_instant: Float[Array, " N"]
     active: Float[Array, "N 6"]
-    label: Int[Array, "N"]
+    label: Int[Array, " N"]
     state: EngineState
     controller: object
     ok: Bool[Array, ""]

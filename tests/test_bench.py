@@ -75,7 +75,7 @@ def test_compared_implementations_take_the_same_rk4_steps(quick):
     to rounding; every rollout row reports that count."""
     res, _ = quick
     numpy_steps = res["baselines"]["numpy_fixed_step"]["rk4_steps_per_sample"]
-    assert numpy_steps == mj.Integrator().substeps(0.1) == 30
+    assert numpy_steps == mj.Integrator().substeps(0.1) == 40
     assert {r["rk4_steps_per_sample"] for r in res["rollout"]} == {numpy_steps}
     assert res["baselines"]["numpy_fixed_step"]["max_rel_diff_vs_jax_fast_f64"] < 1e-10
 

@@ -192,3 +192,19 @@ def test_closed_loop_bad_inputs():
         mj.simulate_closed_loop(P, CTRL, jnp.full(10, 30.0), start="cold")
     with pytest.raises(ValueError, match="throttle_deg"):
         mj.simulate_closed_loop(P, CTRL, jnp.full(10, 12.0))
+
+
+def test_float32_closed_loop_runs_and_agrees_with_float64():
+    """float32 (the default without x64) must not report failure: the steady start
+    relaxes its tolerances to what float32 can meet."""
+    p32 = jax.tree.map(lambda x: x.astype(jnp.float32), P)
+    t32 = mj.calibrate_feedforward(p32)
+    assert t32.fuel_kg_s.dtype == jnp.float32
+    a = jnp.asarray(STAIR[:60], jnp.float32)
+    g32 = jax.tree.map(lambda x: x.astype(jnp.float32), mj.PAPER_GAINS)  # x64 is on here
+    tr32 = mj.simulate_closed_loop(p32, mj.Controller(t32, g32), a)
+    tr64 = mj.simulate_closed_loop(P, CTRL, STAIR[:60])
+    assert bool(tr32.ok) and tr32.y_meas.dtype == jnp.float32
+    rel = np.max(np.abs(np.asarray(tr32.y_meas, float) - np.asarray(tr64.y_meas))
+                 / np.asarray(tr64.y_meas))
+    assert rel < 2e-3, rel

@@ -1,7 +1,6 @@
 """Each documented bad input of the engine raises a clear, named error."""
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
