@@ -1,6 +1,7 @@
 """A synthetic 2-input, 2-output nonlinear dynamic system shared by the NARX tests
 (simulated in NumPy, independent of the library)."""
 
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -38,3 +39,11 @@ def simulate(u):
 def dataset(n, seed):
     u = _ras(n, np.random.default_rng(seed))
     return u, simulate(u)
+
+
+def scaled_mae(model, y, y_hat):
+    """Per-output MAE in the model's scaled units (eq. 14), skipping the first max_lag rows."""
+    s = model.y_scaler
+    return np.asarray(
+        jnp.mean(jnp.abs(s.transform(y) - s.transform(y_hat))[model.max_lag :], axis=0)
+    )

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import fdi
-from synthetic_system import _ras, dataset, simulate  # noqa: F401
+from synthetic_system import _ras, dataset, scaled_mae, simulate  # noqa: F401
 from fdi import (
     MinMaxScaler,
     RegressorSpec,
@@ -23,13 +23,6 @@ from fdi import (
 # ---------------------------------------------------------------------------------------
 # the test system
 # ---------------------------------------------------------------------------------------
-
-
-def scaled_mae(model, y, y_hat):
-    s = model.y_scaler
-    return np.asarray(
-        jnp.mean(jnp.abs(s.transform(y) - s.transform(y_hat))[model.max_lag :], axis=0)
-    )
 
 
 @pytest.fixture(scope="module")

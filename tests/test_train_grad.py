@@ -8,7 +8,7 @@ import numpy as np
 import optax
 import pytest
 
-from synthetic_system import _ras, dataset, simulate  # noqa: F401
+from synthetic_system import _ras, dataset, scaled_mae, simulate  # noqa: F401
 
 from fdi import fit_narx_rls, init_narx, predict_independent, simulation_loss, train_narx_grad
 from fdi._train_grad import _loss, _setup
@@ -18,12 +18,8 @@ from fdi._train_grad import _loss, _setup
 # ---------------------------------------------------------------------------------------
 
 
-def scaled_mae(model, u, y):
-    s = model.y_scaler
-    y_hat = predict_independent(model, u, y)
-    return np.asarray(
-        jnp.mean(jnp.abs(s.transform(y) - s.transform(y_hat))[model.max_lag :], axis=0)
-    )
+def free_run_mae(model, u, y):
+    return scaled_mae(model, y, predict_independent(model, u, y))
 
 
 @pytest.fixture(scope="module")
@@ -82,11 +78,11 @@ def test_gradient_vs_finite_differences(loss):
 
 def test_truncated_training_beats_rls(rls_model, data):
     (u, y), (uv, yv) = data
-    before = scaled_mae(rls_model, uv, yv)
+    before = free_run_mae(rls_model, uv, yv)
     trained, hist = train_narx_grad(
         rls_model, u, y, optimizer=optax.adam(1e-2), steps=150, loss="truncated", window=50
     )
-    after = scaled_mae(trained, uv, yv)
+    after = free_run_mae(trained, uv, yv)
     print(f"held-out free-run MAE: RLS {before} -> truncated-window training {after}")
     assert hist.shape == (150,) and hist[-1] < 0.2 * hist[0]
     assert np.all(after < 0.5 * before) and np.all(after < 0.035)
@@ -94,12 +90,12 @@ def test_truncated_training_beats_rls(rls_model, data):
 
 def test_full_and_multiple_shooting(rls_model, data):
     (u, y), (uv, yv) = data
-    before = scaled_mae(rls_model, uv, yv)
+    before = free_run_mae(rls_model, uv, yv)
     for loss, kw in (("full", {}), ("multiple_shooting", dict(window=50))):
         trained, hist = train_narx_grad(
             rls_model, u, y, optimizer=optax.adam(1e-2), steps=80, loss=loss, **kw
         )
-        after = scaled_mae(trained, uv, yv)
+        after = free_run_mae(trained, uv, yv)
         print(f"{loss}: held-out free-run MAE {before} -> {after}")
         assert hist[-1] < 0.2 * hist[0]
         assert np.all(after < 0.75 * before)
@@ -123,7 +119,7 @@ def test_from_scratch_with_frozen_centres(data):
     np.testing.assert_array_equal(trained.net.widths, start.net.widths)
     np.testing.assert_array_equal(trained.y_scaler.lo, start.y_scaler.lo)
     assert not np.array_equal(trained.net.weights, start.net.weights)
-    after = scaled_mae(trained, uv, yv)
+    after = free_run_mae(trained, uv, yv)
     print(f"from scratch, frozen centres/widths: held-out free-run MAE {after}")
     assert np.all(after < 0.06)
 
