@@ -129,12 +129,15 @@ def simulate_closed_loop_batch(
     if jnp.shape(fuel_offset_kg_s) != jnp.shape(throttle_deg):
         raise ValueError(f"fuel_offset_kg_s must have the shape of throttle_deg "
                          f"{jnp.shape(throttle_deg)}, got {jnp.shape(fuel_offset_kg_s)}")
-    throttle_deg = check_throttle(throttle_deg)
+    # A concrete throttle is checked here, before tracing (a ValueError naming the
+    # index); throttle and faults are checked again inside the kernel, per device (an
+    # `eqx.error_if` on a sharded array outside `shard_map` makes XLA replicate and
+    # re-partition it: "involuntary full rematerialization").
+    if not is_traced(throttle_deg):
+        throttle_deg = check_throttle(throttle_deg)
     dtype = jnp.result_type(params.p_a, throttle_deg)
     batch = jnp.shape(throttle_deg)[0]
     faults = no_faults(dtype) if faults is None else faults
-    if is_traced(faults):
-        faults = check_faults(faults)
     faults = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x, dtype), (batch, N_FAULTS)),
                           faults)
     if key is not None and jnp.shape(key)[:1] != (batch,):
@@ -147,8 +150,7 @@ def simulate_closed_loop_batch(
     return _rollout(params, controller, jnp.asarray(throttle_deg, dtype),
                     jnp.asarray(fuel_offset_kg_s, dtype), dt, jnp.asarray(t0, dtype), faults,
                     start, options, integrator.substeps(dt), jnp.asarray(noise, dtype), key,
-                    record, block,
-                    padded, unroll, mesh)
+                    record, block, padded, unroll, mesh)
 
 
 def batch_substeps(dt: float, integrator: Integrator = Integrator()) -> int:
@@ -193,6 +195,8 @@ def _rollout(params, controller, throttle, offset, dt, t0, faults, start, option
 
     def per_device(shared, scen):
         params, controller, t0, noise = shared
+        # Checks on this device's share of the scenarios (errors raised inside jit).
+        scen = (check_throttle(scen[0]), scen[1], check_faults(scen[2]), *scen[3:])
         n_blocks = scen[0].shape[0] // block
         to_blocks = lambda x: x.reshape((n_blocks, block) + x.shape[1:])
         out = jax.lax.map(
