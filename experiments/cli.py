@@ -168,9 +168,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_simulate)
 
     # commands that live beside their experiments
-    from . import bench, fit_params, sweep
+    from . import bench, detector_design, fit_params, sweep
 
     sweep.add_parser(sub)
+    detector_design.add_parser(sub)
     bench.add_parser(sub)
     fit_params.add_parser(sub)
     return p

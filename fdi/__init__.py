@@ -107,6 +107,15 @@ from ._sensitivity import steady_outputs as steady_outputs
 from ._estimate import FaultEstimate as FaultEstimate
 from ._estimate import estimate_fault as estimate_fault
 from ._estimate import replay_carries as replay_carries
+from ._design import DesignSet as DesignSet
+from ._design import BandDesign as BandDesign
+from ._design import CusumDesign as CusumDesign
+from ._design import design_set as design_set
+from ._design import evaluate as evaluate_design
+from ._design import calibrate_bands as calibrate_bands
+from ._design import design_roc as design_roc
+from ._design import design_gradient as design_gradient
+from ._design import design_cusum as design_cusum
 from ._scenarios import TABLE4_ONSETS as TABLE4_ONSETS
 from ._scenarios import ScenarioBatch as ScenarioBatch
 from ._scenarios import inputs_of as inputs_of

@@ -26,8 +26,11 @@ def throttle_beta2(params: EngineParams, p_i):
     sqrt(1 − ((p_r − p_c)/(1 − p_c))²). p_r = p_i/p_a is clipped to [0, 1] (no reverse
     flow: β2 = 0 at p_r ≥ 1). The square root is guarded so its gradient stays finite
     at p_r = 1, where the true slope is infinite."""
-    p_r = jnp.clip(p_i / params.p_a, 0.0, 1.0)
-    z = (p_r - params.p_c) / (1.0 - params.p_c)
+    # Divisions by parameters are written as products with their reciprocals (scalars,
+    # computed once per call however large the batch): a vector division costs several
+    # times a product on the CPU, and XLA does not make this rewrite itself.
+    p_r = jnp.clip(p_i * (1.0 / params.p_a), 0.0, 1.0)
+    z = (p_r - params.p_c) * (1.0 / (1.0 - params.p_c))
     unchoked = jnp.sqrt(jnp.maximum(1.0 - z**2, _TINY))
     return jnp.where(p_r < params.p_c, 1.0, jnp.where(p_r >= 1.0, 0.0, unchoked))
 
@@ -76,7 +79,10 @@ def eta_lambda(params: EngineParams, lam):
 def eta_speed(params: EngineParams, n):
     """Speed efficiency η_n = c0·(1 − c1·n^(−c2)) + offset (3.5), n in krpm."""
     c = params.eta_n
-    return c[0] * (1.0 - c[1] * jnp.maximum(n, 1e-3) ** (-c[2])) + params.eta_n_offset
+    # n^(-c2) as exp(-c2·log n): XLA's CPU `pow` in float64 is a scalar library call,
+    # which alone took over half of the batched rollout's time; exp and log vectorise.
+    return c[0] * (1.0 - c[1] * jnp.exp(-c[2] * jnp.log(jnp.maximum(n, 1e-3)))) \
+        + params.eta_n_offset
 
 
 def eta_pressure(params: EngineParams, p_i):
@@ -121,3 +127,15 @@ def exhaust_delay(params: EngineParams, n):
     """Exhaust transport delay to the EGO sensor Δτ_e = c0/(n_cyl·n_rpm) + c1 [s] (3.6)."""
     n_rpm = 1000.0 * jnp.maximum(n, 1e-3)
     return params.exhaust_delay[0] / (params.n_cyl * n_rpm) + params.exhaust_delay[1]
+
+
+def injection_torque_rate(params: EngineParams, n):
+    """1/Δτ_d [1/s], the injection lag's rate, without a vector division."""
+    n_rpm = 1000.0 * jnp.maximum(n, 1e-3)
+    return n_rpm * (1.0 / (60.0 * (1.0 + 1.0 / params.n_cyl)))
+
+
+def exhaust_rate(params: EngineParams, n):
+    """1/Δτ_e [1/s] = n_cyl·n_rpm/(c0 + c1·n_cyl·n_rpm), one vector division."""
+    z = params.n_cyl * 1000.0 * jnp.maximum(n, 1e-3)
+    return z / (params.exhaust_delay[0] + params.exhaust_delay[1] * z)

@@ -40,7 +40,7 @@ def flows(params: EngineParams, y: EngineState, inputs: Inputs, active) -> Flows
     m_f = (1.0 - x) * m_fi + y.m_ff  # eqs. 5–6
     m_f_safe = jnp.maximum(m_f, 1e-12)
     afr = m_ap / m_f_safe
-    return Flows(m_at, m_ap, leak, m_fi, m_f, x, afr / params.L_th, afr)
+    return Flows(m_at, m_ap, leak, m_fi, m_f, x, afr * (1.0 / params.L_th), afr)
 
 
 def vector_field(t, y: EngineState, args) -> EngineState:
@@ -58,28 +58,31 @@ def vector_field(t, y: EngineState, args) -> EngineState:
     params, inputs, active, options = args
     f = flows(params, y, inputs, active)
     R, V, kappa, T_a = params.R, params.V_i, params.kappa, params.T_a
+    # Divisions by parameters as products with scalar reciprocals (see
+    # `_submodels.throttle_beta2`): only divisions by states remain vector divisions.
+    r_v = R / V
 
     # Manifold pressure [bar/s] (3.2): the throttle fills, the ports and the leak empty.
     if options.pressure_form == "isothermal":
-        dp = R * y.T_i / V * (f.m_at - f.m_ap + params.m_egr - f.leak)
+        dp = r_v * y.T_i * (f.m_at - f.m_ap + params.m_egr - f.leak)
     else:  # adiabatic (Hendricks 2000)
-        dp = kappa * R / V * (
+        dp = kappa * r_v * (
             f.m_at * T_a - f.m_ap * y.T_i + params.m_egr * params.T_egr - f.leak * y.T_i
         )
     # Manifold temperature [K/s] (3.2, seed eq. 2); the leak is not in it (literal eq. 18).
-    dT = R * y.T_i / (y.p_i * V) * (
+    dT = r_v * y.T_i / y.p_i * (
         -f.m_ap * (kappa - 1.0) * y.T_i
         + f.m_at * (kappa * T_a - y.T_i)
         + params.m_egr * (kappa * params.T_egr - y.T_i)
     )
     # Fuel film [kg/s²] (3.4, seed eq. 4).
-    dm_ff = (f.x * f.m_fi - y.m_ff) / sm.film_time_constant(params)
+    dm_ff = (f.x * f.m_fi - y.m_ff) * (1.0 / sm.film_time_constant(params))
 
     # Transport delays: first-order lags with the delay as time constant, or none.
     if options.delay_mode == "lag":
         m_f_torque, lam_exhaust = y.m_f_d, y.lam_d
-        dm_f_d = (f.m_f - y.m_f_d) / sm.injection_torque_delay(params, y.n)
-        dlam_d = (f.lam - y.lam_d) / sm.exhaust_delay(params, y.n)
+        dm_f_d = (f.m_f - y.m_f_d) * sm.injection_torque_rate(params, y.n)
+        dlam_d = (f.lam - y.lam_d) * sm.exhaust_rate(params, y.n)
     else:
         m_f_torque, lam_exhaust = f.m_f, f.lam
         dm_f_d = jnp.zeros_like(y.m_f_d)
@@ -92,10 +95,10 @@ def vector_field(t, y: EngineState, args) -> EngineState:
         + sm.pumping_power(params, y.n, y.p_i)
         + sm.load_power(params, y.n)
     )
-    dn = (params.H_u * eta_i * m_f_torque - p_loss) / (params.inertia * y.n)
+    dn = (params.H_u * eta_i * m_f_torque - p_loss) * (1.0 / params.inertia) / y.n
 
     # EGO sensor: first-order lag of the exhaust λ (3.6).
-    dlam_s = (lam_exhaust - y.lam_s) / params.tau_ego
+    dlam_s = (lam_exhaust - y.lam_s) * (1.0 / params.tau_ego)
     return EngineState(dp, dT, dn, dm_ff, dlam_s, dm_f_d, dlam_d)
 
 
