@@ -756,7 +756,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--samples", type=int, default=None, help="samples per scenario")
     p.add_argument("--devices", default=None, help="comma-separated device counts (1,2)")
     p.add_argument("--steps-per-second", type=int, default=None,
-                   help="RK4 steps per simulated second (default: the library's, 300)")
+                   help="RK4 steps per simulated second (default: the library's Integrator())")
     p.set_defaults(func=cmd_bench)
     return p
 

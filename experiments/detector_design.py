@@ -267,19 +267,21 @@ def _figure(path: Path, results: dict, curve: list) -> None:
         pc = results[name]["held_out"]["per_class"]
         vals = [(pc.get(i) or {}).get("mean_delay_s") for i in range(1, len(x) + 1)]
         a1.bar(x + (j - len(names) / 2 + 0.5) * w,
-               [np.nan if v is None else v for v in vals], w, label=name)
+               [np.nan if v is None else v for v in vals], w, label=name, color=f"C{j}")
     a1.set_xticks(x, [n.replace("_", "\n") for n in mj.FAULT_NAMES], fontsize=8)
     a1.set_ylabel("mean detection delay, s (held-out)")
     a1.legend(fontsize=7)
     a1.set_title("Detection delay per fault")
     fa = [c["held_out_far"] for c in curve]
     pd = [c["held_out_penalised_delay_s"] for c in curve]
-    a2.plot(fa, pd, "o-", label="ROC search, budgets " + ", ".join(
+    a2.plot(fa, pd, "k.--", lw=0.8, label="ROC search at budgets " + ", ".join(
         f"{c['target_far']:g}" for c in curve))
-    for name, r in results.items():
+    for j, (name, r) in enumerate(results.items()):
         ho = r["held_out"]
-        a2.plot(ho["far"], ho["penalised_delay_s"], "s", ms=7, label=name)
-    a2.set_xlabel("FAR (held-out, per sample)")
+        a2.plot(ho["far"], ho["penalised_delay_s"], "s", ms=7, color=f"C{j}", label=name)
+    a2.set_xscale("symlog", linthresh=1e-4)
+    a2.set_yscale("log")
+    a2.set_xlabel("FAR (held-out, per sample; linear below 1e-4)")
     a2.set_ylabel("penalised mean delay, s")
     a2.set_title("Delay vs false-alarm rate")
     a2.legend(fontsize=7)

@@ -120,18 +120,24 @@ class BandDesign(eqx.Module):
 
 class CusumDesign(eqx.Module):
     """A CUSUM detector on centred raw residuals: r_c − bias_c, drift ν_c, threshold h_c
-    (residual units), reset "none"; residuals in the warm-up are zeroed first so that the
-    start-up transient does not charge the statistics."""
+    (residual units), `reset` as in `fdi.cusum`; residuals in the warm-up are zeroed first
+    so that the start-up transient does not charge the statistics."""
 
     bias: jax.Array
     drift: jax.Array
     threshold: jax.Array
     warmup: int = eqx.field(static=True)
+    reset: str = eqx.field(default="zero", static=True)
 
-    def alarm(self, raw):
+    def statistic(self, raw):
+        """(N,) max over channels and sides of g/threshold, and the (N,) alarm."""
         r = raw - self.bias
         r = jnp.where((jnp.arange(raw.shape[0]) >= self.warmup)[:, None], r, 0.0)
-        return cusum(r, drift=self.drift, threshold=self.threshold, reset="none").alarm
+        c = cusum(r, drift=self.drift, threshold=self.threshold, reset=self.reset)
+        return jnp.max(jnp.maximum(c.g_pos, c.g_neg) / self.threshold, axis=-1), c.alarm
+
+    def alarm(self, raw):
+        return self.statistic(raw)[1]
 
 
 def evaluate(design, data: DesignSet) -> dict:
@@ -391,12 +397,21 @@ def design_gradient(data: DesignSet, target_far: float, *, init: BandDesign | No
 
 
 def design_cusum(data: DesignSet, target_far: float, *,
-                 drifts=(0.5, 1.0, 2.0, 4.0, 8.0), spread_quantile: float = 0.95) -> SearchResult:
+                 drifts=(0.5, 1.0, 2.0, 4.0, 8.0), spread_quantile: float = 0.95,
+                 reset: str = "zero") -> SearchResult:
     """CUSUM per channel on the raw residuals: bias = fault-free median, unit = the
     fault-free `spread_quantile` of |r − bias|; drift ν = κ·unit for κ in `drifts`; a
     common threshold h·unit calibrated to `target_far`; the smallest penalised delay wins.
+
+    With `reset="none"` the statistic does not depend on h and h is the exact order
+    statistic (as for the bands); but then the statistic a fault built up decays only at
+    rate ν after it, and that tail, beyond the grace window, is charged as false alarms.
+    With `reset="zero"` (default) each crossing restarts the side, and h is found by
+    bisection on log h (FAR falls with h), to a relative 1e-6.
     """
     _check_target(target_far)
+    if reset not in ("zero", "none"):
+        raise ValueError(f"reset must be 'zero' or 'none', got {reset!r}")
     free = data.scored_fault_free
     r = np.asarray(data.raw)[np.asarray(free)]  # (M, c)
     bias = np.median(r, axis=0)
@@ -404,24 +419,40 @@ def design_cusum(data: DesignSet, target_far: float, *,
     unit = np.where(unit > 0, unit, 1.0)
     dtype = data.raw.dtype
     bias_j, unit_j = jnp.asarray(bias, dtype), jnp.asarray(unit, dtype)
+    allowed = _allowed(data, target_far)
     grid, best = [], None
     for kappa in drifts:
         if kappa < 0:
             raise ValueError(f"every drift must be >= 0, got {kappa}")
-        probe = CusumDesign(bias_j, kappa * unit_j, jnp.full_like(unit_j, 1e30), data.warmup)
-
-        def stat(raw, probe=probe):  # max over channels and sides, in units
-            rr = raw - probe.bias
-            rr = jnp.where((jnp.arange(raw.shape[0]) >= probe.warmup)[:, None], rr, 0.0)
-            c = cusum(rr, drift=probe.drift, threshold=probe.threshold, reset="none")
-            return jnp.max(jnp.maximum(c.g_pos, c.g_neg) / unit_j, axis=-1)
-
-        score = jax.jit(jax.vmap(stat))(data.raw)
-        h = max(_calibrate(score, free, target_far), 1e-12)
-        d = CusumDesign(bias_j, kappa * unit_j, h * unit_j, data.warmup)
+        make = lambda h, kappa=kappa: CusumDesign(bias_j, kappa * unit_j, h * unit_j,
+                                                  data.warmup, reset)
+        if reset == "none":
+            score = _cusum_stats(make(jnp.asarray(1.0, dtype)), data.raw)
+            h = max(_calibrate(score, free, target_far), 1e-12)
+        else:
+            lo, hi = -7.0, 9.0  # log10 h in units
+            for _ in range(60):
+                mid = 0.5 * (lo + hi)
+                n_fa = int(_cusum_false_alarms(make(jnp.asarray(10.0 ** mid, dtype)),
+                                               data.raw, free))
+                lo, hi = (mid, hi) if n_fa > allowed else (lo, mid)
+                if hi - lo < 4e-7:
+                    break
+            h = 10.0 ** hi
+        d = make(jnp.asarray(h, dtype))
         sc = evaluate(d, data)
         grid.append({"drift_units": float(kappa), "threshold_units": h, **_brief(sc)})
         key = (sc["penalised_delay_s"], sc["far"])
         if best is None or key < best[0]:
             best = (key, d)
     return SearchResult(best[1], grid)
+
+
+@eqx.filter_jit
+def _cusum_stats(design, raw):
+    return jax.vmap(lambda r: design.statistic(r)[0])(raw)
+
+
+@eqx.filter_jit
+def _cusum_false_alarms(design, raw, free):
+    return jnp.sum(jax.vmap(design.alarm)(raw) & free)

@@ -136,17 +136,24 @@ def test_gradient_design_meets_budget_and_does_not_lose_to_its_start():
     assert res.grid[-1]["soft_penalised_delay_s"] < res.grid[0]["soft_penalised_delay_s"]
 
 
-def test_cusum_design_equals_fdi_cusum():
+@pytest.mark.parametrize("reset", ["zero", "none"])
+def test_cusum_design_equals_fdi_cusum_and_meets_the_budget(reset):
     d = _planted(seed=6)
-    res = design_cusum(d, 0.002, drifts=(0.5, 1.0))
+    res = design_cusum(d, 0.002, drifts=(0.5, 1.0), reset=reset)
     c = res.design
-    assert evaluate(c, d)["far"] <= 0.002
+    sc = evaluate(c, d)
+    assert sc["far"] <= 0.002
+    if reset == "zero":  # with "none" the post-fault tail eats the budget (docstring)
+        assert sc["detected"] == 1.0
     raw = np.asarray(d.raw[7])
     r = raw - np.asarray(c.bias)
     r[:WARMUP] = 0.0
-    ref = fdi.cusum(r, drift=c.drift, threshold=c.threshold, reset="none").alarm
+    ref = fdi.cusum(r, drift=c.drift, threshold=c.threshold, reset=reset).alarm
     np.testing.assert_array_equal(np.asarray(c.alarm(jnp.asarray(raw))), np.asarray(ref))
     assert len(res.grid) == 2
+    # the budget is used: a threshold 1 % lower breaks it
+    lower = type(c)(c.bias, c.drift, c.threshold * 0.99, c.warmup, c.reset)
+    assert evaluate(lower, d)["n_false_alarms"] > sc["n_false_alarms"]
 
 
 def test_bad_input():
