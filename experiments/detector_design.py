@@ -17,7 +17,8 @@ Protocol:
 - Designs: *fixed* = reproduce's (μ 0.9, bands at the fault-free 0.999 quantile + 10 %,
   N = 3); *paper bands* = the paper's hand-chosen bands with μ 0.9, N = 1; *ROC search*
   over μ × N with bands scaled to the FAR budget; *gradient* per-channel widths and μ on
-  the smooth surrogate, started from the ROC winner; *CUSUM* on the raw residuals. The
+  the smooth surrogate of the delay (and, as a second row, of the per-sample TDR), started
+  from the ROC winner; *CUSUM* (reset "zero") on the raw residuals. The
   FAR budget of the optimised designs is `SAFETY` times the fixed design's own FAR on the
   validation sweep: false alarms come in bursts where the model is worst, so a budget met
   exactly on validation scatters on held-out data; the factor buys "equal or lower FAR".
@@ -123,6 +124,9 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/detector_design
     grad = D.design_gradient(val, target, init=roc.design, steps=60 if quick else 300)
     timings["gradient_s"] = time.perf_counter() - t0
     designs["gradient"] = grad.design
+    grad_tdr = D.design_gradient(val, target, init=roc.design, steps=60 if quick else 300,
+                                 objective="tdr")
+    designs["gradient (TDR objective)"] = grad_tdr.design
     t0 = time.perf_counter()
     cus = D.design_cusum(val, target)
     timings["cusum_s"] = time.perf_counter() - t0
@@ -146,7 +150,7 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/detector_design
                       "held_out_detected": ho["detected"]})
     fixed_ho = results["fixed (reproduce)"]["held_out"]
     verdict = {}
-    for name in ("ROC search", "gradient", "CUSUM"):
+    for name in ("ROC search", "gradient", "gradient (TDR objective)", "CUSUM"):
         ho = results[name]["held_out"]
         verdict[name] = {
             "lower_mean_delay": ho["mean_delay_s"] < fixed_ho["mean_delay_s"],
@@ -164,7 +168,7 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/detector_design
                      "fixed_validation_far": f_val["far"], "quick": quick},
         "designs": results, "verdict_vs_fixed_on_held_out": verdict,
         "roc_grid_validation": roc.grid, "cusum_grid_validation": cus.grid,
-        "gradient_trace": grad.grid, "roc_tradeoff_held_out": curve,
+        "gradient_trace": grad.grid, "gradient_tdr_trace": grad_tdr.grid, "roc_tradeoff_held_out": curve,
         "timings_s": {**timings, "total": time.perf_counter() - t_start},
     }
     _write(out / "metrics.json", json.dumps(_clean(metrics), indent=2))

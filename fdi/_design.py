@@ -295,10 +295,12 @@ def _allowed(data: DesignSet, target_far: float) -> int:
     return math.floor(target_far * int(jnp.sum(data.scored_fault_free)))
 
 
-def _surrogate(theta, data: DesignSet, centre, half0, n: int, tau: float, allowed: int):
-    """Smooth expected delay of the band design `theta`, its common scale calibrated
-    inside the loss to the FAR budget (a differentiable order statistic, so the budget
-    holds exactly at every step and only the shape of the bands and μ are free)."""
+def _surrogate(theta, data: DesignSet, centre, half0, n: int, tau: float, allowed: int,
+               objective: str = "delay"):
+    """Smooth loss of the band design `theta`, its common scale calibrated inside the loss
+    to the FAR budget (a differentiable order statistic, so the budget holds exactly at
+    every step and only the shape of the bands and μ are free). `objective`: "delay",
+    the expected penalised delay [s]; or "tdr", minus the soft per-sample TDR."""
     mu = jax.nn.sigmoid(theta["mu_logit"])
     rel = half0 * jnp.exp(theta["log_scale"] - jnp.mean(theta["log_scale"]))
     free = data.scored_fault_free
@@ -323,16 +325,20 @@ def _surrogate(theta, data: DesignSet, centre, half0, n: int, tau: float, allowe
         # expected samples before the first alarm of each event (capped at its window)
         survive = jnp.exp(jnp.cumsum(jnp.where(win, log_quiet[None, :], 0.0), axis=1))
         delay = jnp.sum(jnp.where(win, survive, 0.0), axis=1) * data.dt
-        return jnp.sum(jnp.where(ev.events.valid, delay, 0.0)), jnp.sum(ev.events.valid)
+        faulty = (labels != 0) & (k >= data.warmup)
+        return (jnp.sum(jnp.where(ev.events.valid, delay, 0.0)), jnp.sum(ev.events.valid),
+                jnp.sum(jnp.where(faulty, -jnp.expm1(log_quiet), 0.0)), jnp.sum(faulty))
 
-    delay_sum, n_events = jax.vmap(one)(s_c, data.labels)
+    delay_sum, n_events, hits, n_faulty = jax.vmap(one)(s_c, data.labels)
+    if objective == "tdr":
+        return -jnp.sum(hits) / jnp.sum(n_faulty)
     return jnp.sum(delay_sum) / jnp.sum(n_events)
 
 
 def design_gradient(data: DesignSet, target_far: float, *, init: BandDesign | None = None,
                     quantile: float = 0.999, steps: int = 300, learning_rate: float = 0.05,
                     tau: float = 0.1, optimizer=None, eval_every: int = 10,
-                    progress=None) -> SearchResult:
+                    objective: str = "delay", progress=None) -> SearchResult:
     """Per-channel band widths and μ by gradient descent on the smooth surrogate of the
     penalised mean delay, with the common scale of the bands calibrated to `target_far`
     inside the loss (`_surrogate`).
@@ -342,14 +348,17 @@ def design_gradient(data: DesignSet, target_far: float, *, init: BandDesign | No
     sigmoid's width relative to each band; `progress` an optional callable(step, loss).
 
     Every `eval_every` steps (and at the start) the current widths are calibrated to the
-    budget and scored exactly on `data`; the best checkpoint by penalised delay is
-    returned, so the result is never worse on `data` than its start (the surrogate's
+    budget and scored exactly on `data`; the best checkpoint by the exact objective
+    (`objective="delay"`: penalised mean delay; `"tdr"`: per-sample TDR) is returned, so the result is never worse on `data` than its start (the surrogate's
     optimum and the exact metric's need not coincide).
 
-    **Returns:** a `SearchResult` whose `grid` holds the optimisation trace."""
+    **Returns:** a `SearchResult` whose `grid` holds the optimisation trace (the surrogate
+    and the exact loss: penalised delay in s, or −TDR)."""
     import optax
 
     _check_target(target_far)
+    if objective not in ("delay", "tdr"):
+        raise ValueError(f"objective must be 'delay' or 'tdr', got {objective!r}")
     if steps < 0 or tau <= 0 or eval_every < 1:
         raise ValueError(f"need steps >= 0, tau > 0, eval_every >= 1; got {steps}, {tau}, "
                          f"{eval_every}")
@@ -368,7 +377,8 @@ def design_gradient(data: DesignSet, target_far: float, *, init: BandDesign | No
 
     @eqx.filter_jit
     def step(theta, state, data):
-        loss, g = jax.value_and_grad(_surrogate)(theta, data, centre, half0, n, tau, allowed)
+        loss, g = jax.value_and_grad(_surrogate)(theta, data, centre, half0, n, tau, allowed,
+                                                 objective)
         upd, state = opt.update(g, state, theta)
         return optax.apply_updates(theta, upd), state, loss
 
@@ -376,7 +386,8 @@ def design_gradient(data: DesignSet, target_far: float, *, init: BandDesign | No
         mu = jax.nn.sigmoid(theta["mu_logit"])
         d = calibrate_bands(data, mu, centre, half0 * jnp.exp(theta["log_scale"]), n,
                             target_far)
-        return d, evaluate(d, data)["penalised_delay_s"]
+        sc = evaluate(d, data)
+        return d, (sc["penalised_delay_s"] if objective == "delay" else -sc["tdr"])
 
     best = checkpoint(theta)
     trace = []
@@ -384,8 +395,7 @@ def design_gradient(data: DesignSet, target_far: float, *, init: BandDesign | No
         theta, state, loss = step(theta, state, data)
         if i % eval_every == 0 or i == steps:
             cand = checkpoint(theta)
-            trace.append({"step": i, "soft_penalised_delay_s": float(loss),
-                          "penalised_delay_s": cand[1]})
+            trace.append({"step": i, "surrogate_loss": float(loss), "exact_loss": cand[1]})
             if cand[1] < best[1]:
                 best = cand
             if progress is not None:

@@ -113,8 +113,8 @@ def test_surrogate_gradient_matches_finite_differences():
     d = _planted(n_free=3, n_faulty=6)
     centre, half = jnp.asarray([0.0, 0.003, 0.0]), jnp.asarray([0.012, 0.012, 0.012])
     theta = {"mu_logit": jnp.asarray(0.7), "log_scale": jnp.asarray([0.1, -0.2, 0.05])}
-    for n in (1, 2):
-        f = lambda t: _surrogate(t, d, centre, half, n, 0.1, 5)
+    for n, objective in ((1, "delay"), (2, "delay"), (1, "tdr")):
+        f = lambda t: _surrogate(t, d, centre, half, n, 0.1, 5, objective)
         g = jax.grad(f)(theta)
         eps = 1e-6
         for name, idx in (("mu_logit", ()), ("log_scale", (1,))):
@@ -133,7 +133,12 @@ def test_gradient_design_meets_budget_and_does_not_lose_to_its_start():
     s0, s1 = evaluate(start, d), evaluate(res.design, d)
     assert s1["far"] <= 0.002
     assert s1["penalised_delay_s"] <= s0["penalised_delay_s"] + 1e-12
-    assert res.grid[-1]["soft_penalised_delay_s"] < res.grid[0]["soft_penalised_delay_s"]
+    assert res.grid[-1]["surrogate_loss"] < res.grid[0]["surrogate_loss"]
+    # the TDR objective: raises the exact per-sample TDR at the same budget
+    res_t = design_gradient(d, 0.002, init=start, steps=40, objective="tdr")
+    s_t = evaluate(res_t.design, d)
+    assert s_t["far"] <= 0.002 and s_t["tdr"] >= s0["tdr"]
+    assert res_t.grid[-1]["surrogate_loss"] < res_t.grid[0]["surrogate_loss"]
 
 
 @pytest.mark.parametrize("reset", ["zero", "none"])
@@ -168,5 +173,7 @@ def test_bad_input():
         design_set(np.zeros((2, 50, 3)), np.zeros((2, 50)), dt=0.1, warmup=5, grace=0)
     with pytest.raises(ValueError, match="warmup"):
         design_set(np.zeros((2, 50, 3)), np.ones((2, 50)), dt=0.1, warmup=60, grace=0)
+    with pytest.raises(ValueError, match="objective"):
+        design_gradient(d, 0.01, objective="auc")
     with pytest.raises(ValueError, match="drift"):
         design_cusum(d, 0.01, drifts=(-1.0,))

@@ -15,7 +15,7 @@ def test_design_experiment_quick(tmp_path):
     assert json.loads((tmp_path / "metrics.json").read_text())["protocol"]["quick"] is True
     budget = m["protocol"]["far_budget"]
     assert budget == pytest.approx(0.5 * m["protocol"]["fixed_validation_far"])
-    for name in ("ROC search", "gradient", "CUSUM"):
+    for name in ("ROC search", "gradient", "gradient (TDR objective)", "CUSUM"):
         val = m["designs"][name]["validation"]
         assert val["far"] <= budget + 1e-12  # the budget is met exactly on validation
     # the optimised band designs detect every validation event, faster than the fixed one
