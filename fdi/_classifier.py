@@ -48,7 +48,7 @@ def classify(clf: FaultClassifier, residuals: Float[ArrayLike, "N c"]) -> Float[
     if residuals.ndim != 2 or residuals.shape[1] != clf.n_channels:
         raise ValueError(f"`residuals` must have shape (N, {clf.n_channels}); "
                          f"got {residuals.shape}")
-    return jax.vmap(clf)(residuals)
+    return clf.net.batch(clf.scaler.transform(residuals))
 
 
 def fit_classifier(

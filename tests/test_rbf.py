@@ -193,3 +193,19 @@ def test_linear_tail_bad_shape():
         RBFNetwork(np.zeros((3, 2)), 1.0, np.zeros((1, 3)), np.zeros(1), np.zeros((1, 3)))
     with pytest.raises(ValueError, match="linear"):
         RBFNetwork(np.zeros((3, 2)), 1.0, np.zeros((1, 3)), np.zeros(1), np.zeros((2, 2)))
+
+
+@pytest.mark.parametrize("linear", [False, True])
+def test_batch_equals_vmap(linear):
+    key = jax.random.key(3)
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    net = RBFNetwork(jax.random.normal(k1, (9, 3)), jnp.abs(jax.random.normal(k2, (9,))) + 0.5,
+                     jax.random.normal(k3, (2, 9)), jnp.array([0.1, -0.2]),
+                     linear=jnp.ones((2, 3)) if linear else None)
+    x = jax.random.normal(k4, (40, 3))
+    np.testing.assert_allclose(np.asarray(net.batch(x)), np.asarray(jax.vmap(net)(x)),
+                               rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(np.asarray(jax.jit(lambda n, x: n.batch(x))(net, x)),
+                               np.asarray(jax.vmap(net)(x)), rtol=1e-13, atol=1e-13)
+    with pytest.raises(ValueError, match="shape"):
+        net.batch(x[:, :2])
