@@ -32,6 +32,15 @@ centres and one shared p-nearest width:
   trained (centres, widths, W, b and A), the step kept by validation free-run MAE;
 - `grad_ms`: the library's `fdi.train_narx_grad` with multiple shooting (no early stop).
 
+One more row outside the two readings (`metric_row`), the only one that reaches all four
+Table 5 numbers at 15 units: `i12_o12/grad_metric_linear`, lags u(k-1), u(k-2), y(k-1),
+y(k-2) (12 regressors; input lag 2 lets the net see a throttle step, which the manifold
+temperature answers with a spike), a linear tail and a trainable (d, d) distance metric
+P, phi_i = exp(-|P (x - c_i)|^2 / sigma^2) (`RBFNetwork.metric`, P = I at the start;
+not in the paper), trained as the `grad_*` rows from its RLS start
+(`i12_o12/rls_tuned_linear`) but longer (`metric_steps` at `metric_lr`) with the
+temperature error weighted x2 in the loss (`metric_weights`).
+
 Run: `python -m experiments.rbf_model [--quick] [--out DIR]`.
 """
 
@@ -81,13 +90,19 @@ class Config:
     timing_hidden: int = 250
     timing_repeats: int = 5
     n_plot: int = 500  # samples in Figs. 14-17 (the paper's 500)
+    metric_row: bool = True  # the generalised-RBF row (lags i12_o12, trainable metric)
+    metric_spec: tuple[tuple[int, ...], tuple[int, ...]] = ((1, 2), (1, 2))  # input, output lags
+    metric_steps: int = 40000  # Adam steps (about 3 min on a CPU core)
+    metric_lr: float = 3e-3
+    metric_weights: tuple[float, ...] = (1.0, 1.0, 2.0, 1.0)  # per-output loss factors
+    metric_eval_every: int = 100
 
     @classmethod
     def quick(cls) -> Config:
         return cls(width_grid=(3.0, 5.0, 8.0), kmeans_restarts=2, grad_specs=("paper_text",),
                    hidden_sweep=(5, 15, 30), sweep_grad=False, grad_steps=200, grad_warmup=40,
                    grad_eval_every=20, ms_steps=150, noisy_rows=False, extra_test_seeds=0,
-                   timing_repeats=3)
+                   timing_repeats=3, metric_steps=300, metric_eval_every=50)
 
 
 # ---------------------------------------------------------------------------------------
@@ -150,7 +165,7 @@ def _fit_tuned(data, hidden, spec, key, cfg, *, linear, mu=1.0, train="train"):
     return best[2], float(best[1]), scores
 
 
-def _grad_train(model, data, cfg, *, train="train"):
+def _grad_train(model, data, cfg, *, train="train", output_weights=None):
     """Adam on the truncated-window free-run loss from `model`; every array of the network
     trains (the library's `train_narx_grad` keeps a linear tail frozen, and has no early
     stopping). Returns (best model on validation, info)."""
@@ -176,7 +191,7 @@ def _grad_train(model, data, cfg, *, train="train"):
     def step(diff, opt_state):
         def loss(d):
             return fdi.simulation_loss(eqx.combine(d, static), u, y, loss="truncated",
-                                       window=cfg.grad_window)
+                                       window=cfg.grad_window, output_weights=output_weights)
 
         value, grads = jax.value_and_grad(loss)(diff)
         updates, opt_state = opt.update(grads, opt_state, diff)
@@ -203,6 +218,7 @@ def _grad_train(model, data, cfg, *, train="train"):
             if s < best[0]:
                 best = (s, i + 1, m)
     info = {"loss": "truncated", "window": cfg.grad_window, "steps": steps, "lr": cfg.grad_lr,
+            "output_weights": None if output_weights is None else list(output_weights),
             "best_step": best[1], "compile_and_first_step_s": compile_s,
             "step_s": t_steps / max(steps - 1, 1),
             "val_curve": [(k, s if np.isfinite(s) else None) for k, s in val_curve],
@@ -424,6 +440,7 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/rbf_model",
 
     **Returns:** the summary dict written to `rbf_model.json`.
     """
+    import equinox as eqx
     import jax
 
     # x64 before mvem_jax is imported: its module-level constants take the dtype in force.
@@ -555,6 +572,25 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/rbf_model",
                 record(f"{spec}/noisy/grad{suffix}", g, spec=spec, method="grad_truncated",
                        mu=None, width_scale=ws, linear=linear, train="train_noisy", info=info,
                        start=f"{spec}/noisy/rls_tuned{suffix}")
+    # ---- the generalised-RBF row: input lags 1-2, linear tail, trainable metric
+    if cfg.metric_row:
+        from fdi._rbf import with_metric
+
+        spec_m = fdi.RegressorSpec(*cfg.metric_spec)
+        label = "i" + "".join(map(str, spec_m.input_lags)) + "_o" + "".join(
+            map(str, spec_m.output_lags))
+        m, ws, scores = _fit_tuned(data, cfg.hidden, spec_m, key, cfg, linear=True)
+        r = record(f"{label}/rls_tuned_linear", m, spec=label, method="rls", mu=1.0,
+                   width_scale=ws, linear=True)
+        r["width_scores_validation"] = scores
+        m0 = eqx.tree_at(lambda x: x.net, m, with_metric(m.net, "full"))
+        cfg_m = dataclasses.replace(cfg, grad_steps=cfg.metric_steps, grad_lr=cfg.metric_lr,
+                                    grad_eval_every=cfg.metric_eval_every)
+        g, info = _grad_train(m0, data, cfg_m, output_weights=cfg.metric_weights)
+        grad_info[f"{label}/grad_metric_linear"] = info
+        record(f"{label}/grad_metric_linear", g, spec=label, method="grad_truncated_metric",
+               mu=None, width_scale=ws, linear=True, info=info,
+               start=f"{label}/rls_tuned_linear")
     timings["table5_s"] = time.perf_counter() - t
 
     # ---- the model the figures show: best validation score among the noise-free

@@ -28,6 +28,8 @@ chunk = 1024            # scenarios per compiled call
 seed = 0                # optional: base seed of the realisations
 warmup_samples = 50     # optional: not scored at the start (default: the detector's)
 grace_samples = 50      # optional: after a fault, not scored as false alarms
+dtype = "float64"       # optional: or "float32" (engine, detector and scoring; about
+                        # twice as fast on a CPU, within the accuracy contract)
 
 [detector]
 train = "reproduce"     # train as `reproduce` does (cached in DIR/detector/) ...
@@ -125,7 +127,8 @@ class PartsIncompleteError(RuntimeError):
 # ------------------------------------------------------------------------------ the config
 
 TOP_KEYS = ("samples", "dt", "seeds", "noise", "chunk", "seed", "warmup_samples",
-            "grace_samples", "detector", "schedule", "fault")
+            "grace_samples", "dtype", "detector", "schedule", "fault")
+DTYPES = ("float64", "float32")
 DETECTOR_KEYS = ("train", "model", "quick", "seed")
 SCHEDULE_KEYS = ("kind", "low_deg", "high_deg", "hold_min_samples", "hold_max_samples",
                  "amplitude_kg_s")
@@ -173,6 +176,7 @@ class SweepConfig:
     schedules: tuple  # of fdi._sweep.ScheduleAxis
     faults: tuple  # of fdi._sweep.FaultAxis
     path: Path | None = None
+    dtype: str = "float64"  # of the engine, the detector and the scoring
 
     def as_dict(self) -> dict:
         """The normalised config (defaults filled in) as written into summary.json."""
@@ -180,7 +184,7 @@ class SweepConfig:
         return {
             "samples": self.samples, "dt": self.dt, "seeds": self.seeds, "noise": self.noise,
             "chunk": self.chunk, "seed": self.seed, "warmup_samples": self.warmup,
-            "grace_samples": self.grace, "detector": det,
+            "grace_samples": self.grace, "dtype": self.dtype, "detector": det,
             "schedule": [dataclasses.asdict(s) for s in self.schedules],
             "fault": [{"name": f.name, "magnitudes": list(f.magnitudes),
                        "onsets_s": list(f.onsets_s),
@@ -279,6 +283,9 @@ def parse_config(raw: dict, path: Path | None = None) -> SweepConfig:
         warmup = _number(warmup, "warmup_samples", integer=True, lo=0, hi=samples - 1)
     if grace is not None:
         grace = _number(grace, "grace_samples", integer=True, lo=0)
+    dtype = raw.get("dtype", "float64")
+    if dtype not in DTYPES:
+        raise SweepConfigError(f"dtype must be one of {DTYPES}, got {dtype!r}")
 
     det = raw.get("detector")
     if not isinstance(det, dict):
@@ -368,7 +375,7 @@ def parse_config(raw: dict, path: Path | None = None) -> SweepConfig:
     if seeds == 0:
         raise EmptyGridError("seeds = 0: the grid is empty")
     return SweepConfig(samples, dt, seeds, noise, chunk, seed, warmup, grace, detector,
-                       schedules, tuple(faults), path)
+                       schedules, tuple(faults), path, dtype)
 
 
 def load_config(path) -> SweepConfig:
@@ -829,6 +836,14 @@ def _finish(out: Path, cfg: SweepConfig, grid, spec, index, res, extra: dict,
     return summary
 
 
+def _cast(tree, dtype: str):
+    import jax
+    import jax.numpy as jnp
+
+    return jax.tree.map(lambda a: a.astype(dtype) if isinstance(a, jax.Array) and
+                        jnp.issubdtype(a.dtype, jnp.floating) else a, tree)
+
+
 def _setup(cfg, out, process_id, wait_timeout_s, verbose):
     import mvem_jax as mj
     from fdi import _sweep
@@ -838,6 +853,8 @@ def _setup(cfg, out, process_id, wait_timeout_s, verbose):
                                  wait_timeout_s=wait_timeout_s, verbose=verbose)
     params = mj.EngineParams()
     controller = mj.default_controller(params)
+    if cfg.dtype != "float64":  # calibrated and trained in float64, then cast
+        det, params, controller = _cast((det, params, controller), cfg.dtype)
     spec = _spec(cfg, det_info["meta"])
     for f in cfg.faults:  # now that the warm-up is known
         for on in f.onsets_s:

@@ -60,6 +60,12 @@ class RBFNetwork(eqx.Module):
     linear: Float[Array, "m d"] | None = eqx.field(default=None, converter=_optional_array)
     """Optional linear tail A (output units per input unit); `None` (the default, the
     paper's network) for none."""
+    metric: Float[Array, "*k d"] | None = eqx.field(default=None, converter=_optional_array)
+    """Optional distance metric (not in the paper): a (d, d) matrix P, so that
+    φ_i = exp(−‖P (x − c_i)‖² / σ_i²) (a Mahalanobis / generalised RBF), or a (d,)
+    vector s of per-input scales, ‖s ⊙ (x − c_i)‖²; P = I (or s = 1) is the plain
+    network. Trainable by gradients like every other field. `None` (the default, the
+    paper's Euclidean distance) for none. See `fdi._rbf.with_metric`."""
 
     def __check_init__(self):
         if self.centres.ndim != 2:
@@ -78,6 +84,14 @@ class RBFNetwork(eqx.Module):
             raise ValueError(
                 f"`linear` must be None or of shape ({self.n_outputs}, {self.n_inputs}); "
                 f"got {self.linear.shape}."
+            )
+        if self.metric is not None and self.metric.shape not in (
+            (self.n_inputs,),
+            (self.n_inputs, self.n_inputs),
+        ):
+            raise ValueError(
+                f"`metric` must be None or of shape ({self.n_inputs},) or "
+                f"({self.n_inputs}, {self.n_inputs}); got {self.metric.shape}."
             )
 
     @property
@@ -112,7 +126,12 @@ class RBFNetwork(eqx.Module):
     def _features(self, x: Float[Array, " d"]) -> Float[Array, " H"]:
         # Squared distance as a sum of squared differences: no cancellation, and a smooth
         # gradient at x = c_i (no sqrt).
-        d2 = jnp.sum((x[None, :] - self.centres) ** 2, axis=-1)
+        if self.metric is None:  # static: a structure choice, not a traced value
+            d2 = jnp.sum((x[None, :] - self.centres) ** 2, axis=-1)
+        else:
+            z = x[None, :] - self.centres
+            z = z * self.metric if self.metric.ndim == 1 else z @ self.metric.T
+            d2 = jnp.sum(z**2, axis=-1)
         return jnp.exp(-d2 / self.widths**2)
 
     def features(self, x: Float[ArrayLike, " d"], *, with_bias: bool = False) -> Float[Array, " F"]:
@@ -199,3 +218,24 @@ def rbf_from_centres(
         jnp.zeros((n_outputs,), dtype),
         jnp.zeros((n_outputs, centres.shape[1]), dtype) if linear else None,
     )
+
+
+def with_metric(net: RBFNetwork, kind: str = "full") -> RBFNetwork:
+    """`net` with a distance metric that leaves it unchanged (P = I, or s = 1), as the
+    start for gradient training of the metric (see `RBFNetwork.metric`).
+
+    **Arguments:**
+
+    - `net`: an [`RBFNetwork`][] (with or without a metric; an existing one is replaced).
+    - `kind`: `"full"` (a (d, d) matrix) or `"diag"` (per-input scales, shape (d,)).
+
+    **Returns:** the network with the identity metric.
+    """
+    d, dtype = net.n_inputs, net.centres.dtype
+    if kind == "full":
+        metric = jnp.eye(d, dtype=dtype)
+    elif kind == "diag":
+        metric = jnp.ones((d,), dtype)
+    else:
+        raise ValueError(f"`kind` must be 'full' or 'diag'; got {kind!r}.")
+    return RBFNetwork(net.centres, net.widths, net.weights, net.bias, net.linear, metric)

@@ -56,13 +56,16 @@ def _atomic_write(path: Path, write) -> None:
 
 
 def _rbf_structure(net: RBFNetwork) -> dict:
-    return {
+    s = {
         "hidden": net.n_hidden,
         "n_regressors": net.n_inputs,
         "n_outputs": net.n_outputs,
         "widths_shape": list(net.widths.shape),
         "linear": net.linear is not None,
     }
+    if net.metric is not None:  # only then, so side-cars of metric-free models are unchanged
+        s["metric_shape"] = list(net.metric.shape)
+    return s
 
 
 def _rbf_like(s: dict, dtype) -> RBFNetwork:
@@ -74,6 +77,8 @@ def _rbf_like(s: dict, dtype) -> RBFNetwork:
         jnp.zeros((m,), dtype),
         # Side-cars written before the linear tail existed have no "linear" key: no tail.
         jnp.zeros((m, d), dtype) if s.get("linear", False) else None,
+        # Side-cars without "metric_shape": the Euclidean distance (no metric).
+        jnp.zeros(tuple(s["metric_shape"]), dtype) if s.get("metric_shape") else None,
     )
 
 

@@ -47,6 +47,7 @@ class _LossConfig:
     starts: tuple[int, ...]  # first predicted sample of each window
     continuity_weight: float
     checkpoint: bool
+    output_weights: tuple[float, ...] | None = None  # per-output factors on the error
 
 
 def _window_starts(n: int, max_lag: int, window: int, stride: int) -> tuple[int, ...]:
@@ -64,7 +65,7 @@ def _loss(params, u_s: Array, y_s: Array, cfg: _LossConfig) -> Array:
     net, spec, lag = model.net, model.spec, cfg.max_lag
     if cfg.kind == "full":
         pred = _free_run_scaled(net, spec, u_s, y_s[:lag], checkpoint=cfg.checkpoint)
-        return jnp.mean((pred - y_s[lag:]) ** 2)
+        return jnp.mean(_weighted(pred - y_s[lag:], cfg) ** 2)
     u_w = _windows(u_s, cfg.starts, lag, cfg.window)  # (W, lag + window, n_u)
     target = _windows(y_s, cfg.starts, 0, cfg.window)  # (W, window, n_y)
     if cfg.kind == "truncated":
@@ -73,13 +74,20 @@ def _loss(params, u_s: Array, y_s: Array, cfg: _LossConfig) -> Array:
         y0 = shoot_y0
     run = lambda u, y0: _free_run_scaled(net, spec, u, y0, checkpoint=cfg.checkpoint)
     pred = jax.vmap(run)(u_w, y0)  # (W, window, n_y)
-    loss = jnp.mean((pred - target) ** 2)
+    loss = jnp.mean(_weighted(pred - target, cfg) ** 2)
     if cfg.kind == "multiple_shooting":
         # Window w+1 starts where window w ends (stride = window ≥ max_lag), so its initial
         # outputs are window w's last `lag` predictions.
         gap = y0[1:] - pred[:-1, cfg.window - lag :]
-        loss = loss + cfg.continuity_weight * jnp.mean(gap**2)
+        loss = loss + cfg.continuity_weight * jnp.mean(_weighted(gap, cfg) ** 2)
     return loss
+
+
+def _weighted(e: Array, cfg: _LossConfig) -> Array:
+    """The error times the per-output weights (last axis), if any."""
+    if cfg.output_weights is None:
+        return e
+    return e * jnp.asarray(cfg.output_weights, e.dtype)
 
 
 def simulation_loss(
@@ -91,20 +99,36 @@ def simulation_loss(
     window: int = 100,
     stride: int | None = None,
     checkpoint: bool = True,
+    output_weights: ArrayLike | None = None,
 ) -> Float[Array, ""]:
     """The free-run simulation loss (mean squared error, scaled outputs) of `model` on
     (u, y), `"full"` or `"truncated"` (see the module docstring); differentiable with
     respect to the model (`eqx.filter_grad`).
 
+    `output_weights`: optional per-output factors (n_y,), > 0, on the scaled error before
+    it is squared (`None`, the default: all 1).
+
     **Returns:** the scalar loss.
     """
     if loss not in ("full", "truncated"):
         raise ValueError(f"`loss` must be 'full' or 'truncated' here; got {loss!r}.")
-    u_s, y_s, cfg = _setup(model, u, y, loss, window, stride, 0.0, checkpoint)
+    u_s, y_s, cfg = _setup(model, u, y, loss, window, stride, 0.0, checkpoint, output_weights)
     return _loss((model, None), u_s, y_s, cfg)
 
 
-def _setup(model, u, y, loss, window, stride, continuity_weight, checkpoint):
+def _output_weights(w, n_y):
+    if w is None:
+        return None
+    w = np.asarray(w, float)
+    if w.shape != (n_y,) or not np.all(np.isfinite(w) & (w > 0)):
+        raise ValueError(
+            f"`output_weights` must be None or {n_y} finite numbers > 0 (one per output); "
+            f"got {w.tolist()}."
+        )
+    return tuple(float(x) for x in w)
+
+
+def _setup(model, u, y, loss, window, stride, continuity_weight, checkpoint, output_weights=None):
     if loss not in _LOSSES:
         raise ValueError(f"`loss` must be one of {_LOSSES}; got {loss!r}.")
     u = _as_2d("u", u)
@@ -142,7 +166,15 @@ def _setup(model, u, y, loss, window, stride, continuity_weight, checkpoint):
         starts = _window_starts(n, lag, int(window), int(stride))
     if not continuity_weight >= 0:
         raise ValueError(f"`continuity_weight` must be >= 0; got {continuity_weight!r}.")
-    cfg = _LossConfig(loss, lag, int(window), starts, float(continuity_weight), bool(checkpoint))
+    cfg = _LossConfig(
+        loss,
+        lag,
+        int(window),
+        starts,
+        float(continuity_weight),
+        bool(checkpoint),
+        _output_weights(output_weights, model.n_outputs),
+    )
     return model.u_scaler.transform(u), model.y_scaler.transform(y), cfg
 
 
@@ -176,6 +208,7 @@ def train_narx_grad(
     train_centres: bool = True,
     train_widths: bool = True,
     checkpoint: bool = True,
+    output_weights: ArrayLike | None = None,
 ) -> tuple[NARXModel, np.ndarray]:
     """Train `model` by gradients of a free-run loss (module docstring).
 
@@ -194,13 +227,20 @@ def train_narx_grad(
     - `train_centres`, `train_widths`: otherwise frozen (the weights and bias always
       train). Widths are projected onto [1e-4, inf) after each step.
     - `checkpoint`: `jax.checkpoint` on the rollout's scan body.
+    - `output_weights`: optional per-output factors (n_y,), > 0, on the scaled error
+      before it is squared (default: all 1).
+
+    A linear tail and a distance metric (`RBFNetwork.metric`), if the network has them,
+    train with the weights.
 
     **Returns:** `(trained_model, loss_history)`, the history one loss per step
     (before that step's update), as a NumPy array.
     """
     if not isinstance(steps, (int, np.integer)) or steps < 0:
         raise ValueError(f"`steps` must be an integer >= 0; got {steps!r}.")
-    u_s, y_s, cfg = _setup(model, u, y, loss, window, stride, continuity_weight, checkpoint)
+    u_s, y_s, cfg = _setup(
+        model, u, y, loss, window, stride, continuity_weight, checkpoint, output_weights
+    )
     optimizer = optax.adam(1e-3) if optimizer is None else optimizer
 
     trainable = jtu.tree_map(lambda _: False, model)
@@ -211,6 +251,8 @@ def train_narx_grad(
     )
     if model.net.linear is not None:  # the linear tail is a weight like W
         trainable = eqx.tree_at(lambda m: m.net.linear, trainable, True)
+    if model.net.metric is not None:  # as is a distance metric
+        trainable = eqx.tree_at(lambda m: m.net.metric, trainable, True)
     if loss == "multiple_shooting":
         shoot_y0 = _windows(y_s, cfg.starts, cfg.max_lag, 0)
         filter_spec = (trainable, True)

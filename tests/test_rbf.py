@@ -209,3 +209,52 @@ def test_batch_equals_vmap(linear):
                                np.asarray(jax.vmap(net)(x)), rtol=1e-13, atol=1e-13)
     with pytest.raises(ValueError, match="shape"):
         net.batch(x[:, :2])
+
+
+# ---------------------------------------------------------------------------------------
+# the optional distance metric ‖P (x − c)‖² (generalised RBF)
+# ---------------------------------------------------------------------------------------
+
+
+def test_metric_default_off_and_identity():
+    from fdi._rbf import with_metric
+
+    rng = np.random.default_rng(5)
+    net, _ = _random_net(rng, per_unit=True)
+    assert net.metric is None
+    for kind, shape in (("full", (3, 3)), ("diag", (3,))):
+        m = with_metric(net, kind)
+        assert m.metric.shape == shape
+        x = rng.normal(size=3)
+        np.testing.assert_allclose(m(x), net(x), rtol=1e-14, atol=1e-15)
+    with pytest.raises(ValueError, match="kind"):
+        with_metric(net, "other")
+
+
+@pytest.mark.parametrize("kind", ["full", "diag"])
+def test_metric_matches_numpy_and_grad(kind):
+    rng = np.random.default_rng(6)
+    net, (c, s) = _random_net(rng, per_unit=True)
+    P = rng.normal(size=(3, 3)) if kind == "full" else rng.uniform(0.5, 2.0, size=3)
+    mnet = RBFNetwork(net.centres, net.widths, net.weights, net.bias, None, P)
+    for _ in range(3):
+        x = rng.normal(size=3)
+        z = x[None, :] - c
+        z = z @ P.T if kind == "full" else z * P
+        phi = np.exp(-(z**2).sum(-1) / s**2)
+        np.testing.assert_allclose(mnet(x), np.asarray(net.weights) @ phi + np.asarray(net.bias),
+                                   rtol=1e-13, atol=1e-14)
+        np.testing.assert_allclose(mnet.features(x), phi, rtol=1e-13, atol=1e-15)
+    g = eqx.filter_grad(lambda n: jnp.sum(n(x)))(mnet)
+    assert g.metric.shape == P.shape and np.all(np.isfinite(g.metric))
+    eps, v = 1e-6, rng.normal(size=P.shape)
+    f = lambda Q: float(jnp.sum(eqx.tree_at(lambda n: n.metric, mnet, Q)(x)))  # noqa: E731
+    fd = (f(P + eps * v) - f(P - eps * v)) / (2 * eps)
+    np.testing.assert_allclose(np.sum(np.asarray(g.metric) * v), fd, rtol=1e-6, atol=1e-10)
+
+
+def test_metric_bad_shape():
+    with pytest.raises(ValueError, match="metric"):
+        RBFNetwork(np.zeros((3, 2)), 1.0, np.zeros((1, 3)), np.zeros(1), None, np.eye(3))
+    with pytest.raises(ValueError, match="metric"):
+        RBFNetwork(np.zeros((3, 2)), 1.0, np.zeros((1, 3)), np.zeros(1), None, np.ones(3))

@@ -381,12 +381,27 @@ def _config(tmp_path, text, name="c.toml"):
      "did you mean 'air_leak'"),
     (("noise = \"default\"", "noise = \"loud\""), sweep.SweepConfigError, "noise"),
     (("kind = \"prbs\"", "kind = \"stair\""), sweep.SweepConfigError, "staircase"),
+    (("chunk = 4", "chunk = 4\ndtype = \"float16\""), sweep.SweepConfigError, "dtype"),
 ])
 def test_bad_config_named_errors(tiny, tmp_path, edit, error, match):
     text = CONFIG.format(detector=f'model = "{tiny["det_dir"]}"')
     assert edit[0] in text
     with pytest.raises(error, match=match):
         sweep.load_config(_config(tmp_path, text.replace(edit[0], edit[1], 1)))
+
+
+def test_float32_sweep_agrees_with_float64(tiny, single_run, tmp_path):
+    """dtype = "float32": every scenario runs; detection and the fault-window statistics
+    agree with the float64 sweep (the noise realisations differ: `jax.random` draws other
+    numbers in float32, so rows are compared loosely, not bit for bit)."""
+    text = tiny["config"].read_text().replace("chunk = 4", "chunk = 4\ndtype = \"float32\"")
+    summary = sweep.main(_config(tmp_path, text), tmp_path / "f32", verbose=False)
+    assert summary["config"]["dtype"] == "float32" and summary["n_failed"] == \
+        single_run[1]["n_failed"]
+    a, b = _rows(single_run[0] / "scenarios.csv"), _rows(tmp_path / "f32" / "scenarios.csv")
+    assert [r["status"] for r in a] == [r["status"] for r in b]
+    ok = [i for i, r in enumerate(a) if r["status"] == "ok" and r["magnitude"] != "0.0"]
+    assert np.mean([a[i]["detected"] == b[i]["detected"] for i in ok]) >= 0.75
 
 
 def test_empty_grid_missing_model_and_memory(tiny, tmp_path):

@@ -166,3 +166,52 @@ def test_bad_inputs(rls_model, data):
     y_nan[7, 0] = np.nan
     with pytest.raises(ValueError, match="`y` must be finite"):
         train_narx_grad(rls_model, u, y_nan, steps=1)
+
+
+# ---------------------------------------------------------------------------------------
+# per-output loss weights and the trainable distance metric
+# ---------------------------------------------------------------------------------------
+
+
+def test_output_weights(rls_model, data):
+    (u, y), _ = data
+    plain = simulation_loss(rls_model, u, y, loss="truncated", window=50)
+    ones = simulation_loss(rls_model, u, y, loss="truncated", window=50, output_weights=[1, 1])
+    np.testing.assert_allclose(ones, plain, rtol=1e-14)
+    # the loss is the mean over outputs of w_j² × that output's mean squared error
+    per = [
+        simulation_loss(rls_model, u, y, loss="truncated", window=50, output_weights=w)
+        for w in ([1.0, 1e-6], [1e-6, 1.0])
+    ]
+    two = simulation_loss(rls_model, u, y, loss="truncated", window=50, output_weights=[1, 2])
+    np.testing.assert_allclose(two, per[0] + 4 * per[1], rtol=1e-9)
+    for bad in ([1.0], [1.0, 0.0], [1.0, np.nan]):
+        with pytest.raises(ValueError, match="output_weights"):
+            simulation_loss(rls_model, u, y, output_weights=bad)
+    with pytest.raises(ValueError, match="output_weights"):
+        train_narx_grad(rls_model, u, y, steps=1, output_weights=[1, 2, 3])
+
+
+def test_metric_trains_and_round_trips(rls_model, data, tmp_path):
+    from fdi import load_model, save_model
+    from fdi._rbf import with_metric
+
+    (u, y), (uv, yv) = data
+    start = eqx.tree_at(lambda m: m.net, rls_model, with_metric(rls_model.net, "full"))
+    np.testing.assert_allclose(predict_independent(start, uv, yv),
+                               predict_independent(rls_model, uv, yv), rtol=1e-12)
+    trained, hist = train_narx_grad(start, u, y, optimizer=optax.adam(1e-2), steps=60,
+                                    window=50, output_weights=[1.0, 2.0])
+    assert not np.array_equal(trained.net.metric, start.net.metric)
+    assert hist[-1] < hist[0]
+    save_model(tmp_path / "m.eqx", trained)
+    back, _ = load_model(tmp_path / "m.eqx")
+    for a, b in zip(jax.tree_util.tree_leaves(trained), jax.tree_util.tree_leaves(back)):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(predict_independent(back, uv, yv),
+                                  predict_independent(trained, uv, yv))
+    # a model without a metric keeps its side-car as before (no "metric_shape" key)
+    save_model(tmp_path / "plain.eqx", rls_model)
+    side = (tmp_path / "plain.eqx.json").read_text()
+    assert "metric_shape" not in side
+    assert load_model(tmp_path / "plain.eqx")[0].net.metric is None
