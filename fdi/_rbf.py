@@ -170,7 +170,12 @@ class RBFNetwork(eqx.Module):
         if x.ndim != 2 or x.shape[1] != self.n_inputs:
             raise ValueError(f"`x` must have shape (N, {self.n_inputs}); got {x.shape}.")
         net = self.checked()
-        d2 = jnp.sum((x[:, None, :] - net.centres[None]) ** 2, axis=-1)
+        if net.metric is None:
+            d2 = jnp.sum((x[:, None, :] - net.centres[None]) ** 2, axis=-1)
+        else:
+            z = x[:, None, :] - net.centres[None]
+            z = z * net.metric if net.metric.ndim == 1 else z @ net.metric.T
+            d2 = jnp.sum(z**2, axis=-1)
         y = jnp.exp(-d2 / net.widths**2) @ net.weights.T + net.bias
         if net.linear is not None:
             y = y + x @ net.linear.T

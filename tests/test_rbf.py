@@ -258,3 +258,13 @@ def test_metric_bad_shape():
         RBFNetwork(np.zeros((3, 2)), 1.0, np.zeros((1, 3)), np.zeros(1), None, np.eye(3))
     with pytest.raises(ValueError, match="metric"):
         RBFNetwork(np.zeros((3, 2)), 1.0, np.zeros((1, 3)), np.zeros(1), None, np.ones(3))
+
+
+@pytest.mark.parametrize("kind", ["full", "diag"])
+def test_metric_batch_equals_vmap(kind):
+    rng = np.random.default_rng(7)
+    net, _ = _random_net(rng, per_unit=True)
+    P = rng.normal(size=(3, 3)) if kind == "full" else rng.uniform(0.5, 2.0, size=3)
+    mnet = RBFNetwork(net.centres, net.widths, net.weights, net.bias, rng.normal(size=(2, 3)), P)
+    xs = jnp.asarray(rng.normal(size=(9, 3)))
+    np.testing.assert_allclose(mnet.batch(xs), jax.vmap(mnet)(xs), rtol=1e-13, atol=1e-14)
