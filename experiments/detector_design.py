@@ -168,7 +168,8 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/detector_design
                      "fixed_validation_far": f_val["far"], "quick": quick},
         "designs": results, "verdict_vs_fixed_on_held_out": verdict,
         "roc_grid_validation": roc.grid, "cusum_grid_validation": cus.grid,
-        "gradient_trace": grad.grid, "gradient_tdr_trace": grad_tdr.grid, "roc_tradeoff_held_out": curve,
+        "gradient_trace": grad.grid, "gradient_tdr_trace": grad_tdr.grid,
+        "roc_tradeoff_held_out": curve,
         "timings_s": {**timings, "total": time.perf_counter() - t_start},
     }
     _write(out / "metrics.json", json.dumps(_clean(metrics), indent=2))

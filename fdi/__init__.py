@@ -111,7 +111,7 @@ from ._design import DesignSet as DesignSet
 from ._design import BandDesign as BandDesign
 from ._design import CusumDesign as CusumDesign
 from ._design import design_set as design_set
-from ._design import evaluate as evaluate_design
+from ._design import evaluate_design as evaluate_design
 from ._design import calibrate_bands as calibrate_bands
 from ._design import design_roc as design_roc
 from ._design import design_gradient as design_gradient

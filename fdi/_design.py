@@ -13,7 +13,8 @@ detection and delay), pooled over the scenarios.
 band shape and rule N, the alarm is `s_N(k) > α`, where s(k) = max_c |e_f,c(k) − m_c|/h_c
 is the band exceedance (`band_exceedance`) and s_N the N-consecutive version of it
 (per channel the minimum over its last N samples, then the maximum over channels: a
-channel flagged after N consecutive samples outside, exactly as `detect` does). FAR(α) is then a step function of α whose smallest admissible value
+channel flagged after N consecutive samples outside, exactly as `detect` does). FAR(α)
+is then a step function of α whose smallest admissible value
 is an order statistic of s_N over the scored fault-free samples: no bisection, no
 tolerance. Both designs end with this calibration, so "FAR ≤ target" holds on the
 validation set by construction and must be checked, not assumed, on held-out data.
@@ -81,7 +82,7 @@ class DesignSet(eqx.Module):
     @property
     def scored_fault_free(self):
         """(S, N) mask of the samples that count in the FAR."""
-        sc = jax.vmap(lambda l: _scored(l, self.warmup, self.grace))(self.labels)
+        sc = jax.vmap(lambda lab: _scored(lab, self.warmup, self.grace))(self.labels)
         return sc & (self.labels == 0)
 
 
@@ -140,7 +141,7 @@ class CusumDesign(eqx.Module):
         return self.statistic(raw)[1]
 
 
-def evaluate(design, data: DesignSet) -> dict:
+def evaluate_design(design, data: DesignSet) -> dict:
     """Pooled scores of `design` (a `BandDesign` or `CusumDesign`) on `data`.
 
     **Returns:** a dict of floats: `far` (pooled per-sample), `tdr`, `detected` (fraction
@@ -151,6 +152,9 @@ def evaluate(design, data: DesignSet) -> dict:
     return _score(_alarms(design, data.raw), data)
 
 
+evaluate = evaluate_design  # the short name used in this module and its tests
+
+
 @eqx.filter_jit
 def _alarms(design, raw):
     return jax.vmap(design.alarm)(raw)
@@ -158,9 +162,9 @@ def _alarms(design, raw):
 
 @eqx.filter_jit
 def _metrics_batch(alarm, labels, dt, warmup, grace):
-    counts = jax.vmap(lambda a, l: _detection_counts(a, l, warmup, grace))(alarm, labels)
-    ev = jax.vmap(lambda a, l: _event_metrics(a, l, dt, warmup, grace, None,
-                                              DESIGN_MAX_EVENTS, 7))(alarm, labels)
+    counts = jax.vmap(lambda a, lab: _detection_counts(a, lab, warmup, grace))(alarm, labels)
+    ev = jax.vmap(lambda a, lab: _event_metrics(a, lab, dt, warmup, grace, None,
+                                                DESIGN_MAX_EVENTS, 7))(alarm, labels)
     return counts, ev
 
 
@@ -349,7 +353,8 @@ def design_gradient(data: DesignSet, target_far: float, *, init: BandDesign | No
 
     Every `eval_every` steps (and at the start) the current widths are calibrated to the
     budget and scored exactly on `data`; the best checkpoint by the exact objective
-    (`objective="delay"`: penalised mean delay; `"tdr"`: per-sample TDR) is returned, so the result is never worse on `data` than its start (the surrogate's
+    (`objective="delay"`: penalised mean delay; `"tdr"`: per-sample TDR) is returned, so
+    the result is never worse on `data` than its start (the surrogate's
     optimum and the exact metric's need not coincide).
 
     **Returns:** a `SearchResult` whose `grid` holds the optimisation trace (the surrogate

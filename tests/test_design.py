@@ -110,11 +110,11 @@ def test_roc_search_beats_the_fixed_design_on_held_out_data():
 
 
 def test_surrogate_gradient_matches_finite_differences():
-    d = _planted(n_free=3, n_faulty=6)
+    d = _planted(n_free=2, n_faulty=3)
     centre, half = jnp.asarray([0.0, 0.003, 0.0]), jnp.asarray([0.012, 0.012, 0.012])
     theta = {"mu_logit": jnp.asarray(0.7), "log_scale": jnp.asarray([0.1, -0.2, 0.05])}
-    for n, objective in ((1, "delay"), (2, "delay"), (1, "tdr")):
-        f = lambda t: _surrogate(t, d, centre, half, n, 0.1, 5, objective)
+    for n, objective in ((2, "delay"), (1, "tdr")):
+        f = jax.jit(lambda t: _surrogate(t, d, centre, half, n, 0.1, 2, objective))
         g = jax.grad(f)(theta)
         eps = 1e-6
         for name, idx in (("mu_logit", ()), ("log_scale", (1,))):

@@ -111,3 +111,13 @@ def test_hidden_sweep_and_timings(run):
     assert t["rls"]["hidden"] == 250 and t["rls"]["samples"] == 2068
     assert t["rls"]["symmetric"]["median_s"] < 1.0  # issue 4: well under a second
     assert 0 < t["grad_step"]["truncated"]["step_s"] < 0.5
+
+
+def test_metric_row_improves_on_its_rls_start(run):
+    """The 15-unit row that reaches Table 5 in the full run (u(k-2) lags, trainable
+    metric, linear tail, long gradient training): in quick mode (300 steps) it must still
+    beat its RLS start and stay finite."""
+    _, s = run
+    g, r = _row(s, "i12_o12/grad_metric_linear"), _row(s, "i12_o12/rls_tuned_linear")
+    assert g["start"] == "i12_o12/rls_tuned_linear" and not g["diverged"]
+    assert _mean_mae(g) < _mean_mae(r)
