@@ -8,6 +8,10 @@ import pytest
 from experiments import rbf_model
 
 OUTPUTS = rbf_model.OUTPUTS
+# ~1 min (the experiment in quick mode): kept out of the default run's 10-minute budget;
+# `.ci/run` runs it with the other slow tests. The library pieces it uses have their own
+# fast tests (test_rbf, test_narx, test_rls, test_train_grad).
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
