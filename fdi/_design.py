@@ -12,6 +12,7 @@ detection and delay), pooled over the scenarios.
 **The budget is met exactly on the validation set.** For a fixed filter constant μ,
 band shape and rule N, the alarm is `s_N(k) > α`, where s(k) = max_c |e_f,c(k) − m_c|/h_c
 is the band exceedance (`band_exceedance`) and s_N the N-consecutive version of it
+(`fdi._thresholds.consecutive_score`, shared with the sweeps' ROC)
 (per channel the minimum over its last N samples, then the maximum over channels: a
 channel flagged after N consecutive samples outside, exactly as `detect` does). FAR(α)
 is then a step function of α whose smallest admissible value
@@ -47,7 +48,7 @@ import numpy as np
 from ._cusum import cusum
 from ._metrics import _detection_counts, _event_metrics, _scored
 from ._residuals import low_pass_filter
-from ._thresholds import Thresholds, detect, thresholds_from_fault_free
+from ._thresholds import Thresholds, consecutive_score, detect, thresholds_from_fault_free
 
 DESIGN_MAX_EVENTS = 4  # events per validation scenario (static size of the event tables)
 
@@ -210,24 +211,6 @@ def _calibrate(score, free_mask, target_far: float):
     return float(s[m - 1 - allowed]) * (1.0 + 1e-9)
 
 
-def _run_score(s_c, n: int):
-    """Per-sample score of the N-consecutive rule: a channel's exceedance run-minimum over
-    its last n samples (a channel is flagged iff it was outside at all n), max over
-    channels. s_c: (N, c) per-channel exceedances |e_f − m|/h; the first n − 1 samples
-    cannot complete a run (score 0). Alarm ≡ score > α with bands scaled by α."""
-    if n == 1:
-        return jnp.max(s_c, axis=-1)
-    windows = jnp.stack([jnp.roll(s_c, i, axis=0) for i in range(n)])
-    run_min = jnp.min(windows, axis=0)
-    run_min = jnp.where((jnp.arange(s_c.shape[0]) >= n - 1)[:, None], run_min, 0.0)
-    return jnp.max(run_min, axis=-1)
-
-
-def _exceedance(raw, mu, centre, half):
-    e_f = low_pass_filter(raw, mu)
-    return jnp.abs(e_f - centre) / half
-
-
 def _band_shape(data: DesignSet, mu, quantile: float):
     """Centre and half-width per channel of the fault-free quantile band at `mu`."""
     e_f = jax.vmap(lambda r: low_pass_filter(r, mu))(data.raw)
@@ -249,7 +232,8 @@ def calibrate_bands(data: DesignSet, mu, centre, half, n_consecutive: int,
 
 @eqx.filter_jit
 def _band_scores(raw, mu, centre, half, n: int):
-    return jax.vmap(lambda r: _run_score(_exceedance(r, mu, centre, half), n))(raw)
+    return jax.vmap(lambda r: consecutive_score(low_pass_filter(r, mu), centre - half,
+                                                centre + half, n))(raw)
 
 
 def _check_target(target_far):
@@ -308,8 +292,9 @@ def _surrogate(theta, data: DesignSet, centre, half0, n: int, tau: float, allowe
     mu = jax.nn.sigmoid(theta["mu_logit"])
     rel = half0 * jnp.exp(theta["log_scale"] - jnp.mean(theta["log_scale"]))
     free = data.scored_fault_free
-    s_c = jax.vmap(lambda r: _exceedance(r, mu, centre, rel))(data.raw)  # (S, N, c)
-    score = jax.vmap(lambda s: _run_score(s, n))(s_c)  # (S, N)
+    e_f = jax.vmap(lambda r: low_pass_filter(r, mu))(data.raw)  # (S, N, c)
+    s_c = jnp.abs(e_f - centre) / rel
+    score = jax.vmap(lambda e: consecutive_score(e, centre - rel, centre + rel, n))(e_f)
     flat = jnp.sort(jnp.where(free, score, -jnp.inf).reshape(-1))
     alpha = flat[flat.shape[0] - 1 - allowed]
 

@@ -62,6 +62,7 @@ from ._detector import Detector, diagnose
 from ._labels import N_CLASSES
 from ._metrics import roc_counts, scenario_metrics
 from ._scenarios import inputs_of, run_scenario
+from ._thresholds import consecutive_score
 
 SCHEDULE_KINDS = ("staircase", "ras", "prbs")
 ROLLOUTS = ("batched", "vmap")
@@ -228,21 +229,6 @@ class ScenarioResult(eqx.Module):
     confusion: Int[Array, "k k"]  # C[i, j]: samples of true class j decided as i
     roc_detected: Int[Array, " t"]
     roc_false_alarms: Int[Array, " t"]
-
-
-def consecutive_score(filtered: Float[Array, "N c"], lower, upper,
-                      n_consecutive: int) -> Float[Array, " N"]:
-    """The ROC score of the module docstring: per channel `band_exceedance` held for
-    `n_consecutive` samples (running minimum), then the worst channel. For
-    `n_consecutive = 1` it is `band_exceedance` itself."""
-    centre = 0.5 * (lower + upper)
-    half = 0.5 * (upper - lower)
-    s = jnp.abs(filtered - centre) / half  # (N, c)
-    held = s
-    for j in range(1, int(n_consecutive)):  # static, small (the detector's N)
-        shifted = jnp.concatenate([jnp.full((j, s.shape[1]), -jnp.inf, s.dtype), s[:-j]])
-        held = jnp.minimum(held, shifted)
-    return jnp.max(held, axis=1)
 
 
 def _staircase(n: int, low, high, hold, dtype):

@@ -225,3 +225,21 @@ def band_exceedance(filtered: ArrayLike, thresholds: Thresholds) -> Float[Array,
     centre = 0.5 * (thresholds.lower + thresholds.upper)
     half = 0.5 * (thresholds.upper - thresholds.lower)
     return jnp.max(jnp.abs(e_f - centre) / half, axis=1)
+
+
+def consecutive_score(filtered: Float[Array, "N c"], lower, upper,
+                      n_consecutive: int) -> Float[Array, " N"]:
+    """The score of the band detector with the N-consecutive rule: per channel the band
+    exceedance |e_f − m|/h (as in `band_exceedance`) held for `n_consecutive` samples
+    (running minimum; −inf before a run can complete), then the worst channel. Its alarm
+    `score > α` is exactly `detect`'s with every band scaled by α about its centre, so
+    sweeping α gives the ROC (`fdi._sweep`) and fixes a FAR budget (`fdi._design`). For
+    `n_consecutive = 1` it is `band_exceedance` itself."""
+    centre = 0.5 * (lower + upper)
+    half = 0.5 * (upper - lower)
+    s = jnp.abs(filtered - centre) / half  # (N, c)
+    held = s
+    for j in range(1, int(n_consecutive)):  # static, small (the detector's N)
+        shifted = jnp.concatenate([jnp.full((j, s.shape[1]), -jnp.inf, s.dtype), s[:-j]])
+        held = jnp.minimum(held, shifted)
+    return jnp.max(held, axis=1)

@@ -11,7 +11,6 @@ import fdi
 from fdi._design import (
     BandDesign,
     _calibrate,
-    _run_score,
     _surrogate,
     calibrate_bands,
     design_cusum,
@@ -52,11 +51,11 @@ def test_calibrate_is_the_exact_order_statistic():
 
 
 @pytest.mark.parametrize("n", [1, 2, 3])
-def test_run_score_matches_detect(n):
+def test_consecutive_score_matches_detect(n):
     rng = np.random.default_rng(2)
     e_f = jnp.asarray(rng.normal(size=(200, 3)))
     centre, half = jnp.asarray([0.1, -0.2, 0.0]), jnp.asarray([1.0, 0.7, 1.3])
-    s = _run_score(jnp.abs(e_f - centre) / half, n)
+    s = fdi._thresholds.consecutive_score(e_f, centre - half, centre + half, n)
     for alpha in (0.5, 1.0, 1.7):
         th = fdi.Thresholds(centre - alpha * half, centre + alpha * half)
         ref = fdi.detect(e_f, th, n).alarm
