@@ -3,7 +3,7 @@ the estimator; and parameter fitting (`mvem_jax.fit_parameters`) on mismatched p
 
 **The chain** (`run_chain`): a Table 4 record of a plant (`_diagnosis_mismatch.PLANTS`,
 magnitudes paper·U(0.5, 1.5)) goes through `fdi.diagnose` with a detector trained on
-the nominal engine (`fdi.commands.reproduce.train`, quick configuration). For each true
+the nominal engine (`fdi.train_detector`, quick configuration). For each true
 fault, `locate` takes the first alarm at or after its onset (within `SEARCH` samples)
 as the detected onset k_a and the most frequent non-zero decision over the next
 `WINDOW` samples as the decided fault. The estimator then gets only these: the decided
@@ -70,19 +70,19 @@ def locate(alarm, decision, k_lo: int, k_hi: int, window: int = WINDOW):
 
 
 def train_detector(seed: int = 0, log=print, light: bool = False):
-    """The detector of `fdi.commands.reproduce.train` in its quick configuration;
+    """The detector of `fdi.train_detector` in its quick configuration;
     `light`: with 200 calibration runs for a per-sample FAR of 5e-3 (instead of 1000
     for 1e-3) and 50 hold-out runs, for smoke runs."""
     import dataclasses
     import time
 
-    from .reproduce import Config, train
+    import fdi
 
-    cfg = Config.quick()
+    cfg = fdi.TrainConfig.quick()
     if light:
         cfg = dataclasses.replace(cfg, n_calibration=200, target_far=5e-3, n_holdout=50)
     t = time.perf_counter()
-    tr = train(cfg, seed=seed)
+    tr = fdi.train_detector(cfg, seed=seed)
     log(f"  detector trained (quick configuration{', light' if light else ''}, "
         f"{time.perf_counter() - t:.1f} s; classifier {tr.classifier_chosen})")
     return tr.detector
@@ -97,7 +97,7 @@ def run_chain(detector, *, plants, n_trials: int, seed: int = 0, log=print) -> d
 
     import fdi
     import mvem_jax as mj
-    from fdi._estimate import estimate_fault
+    from fdi._diagnosis._estimate import estimate_fault
 
     P = mj.EngineParams()
     ctrl = mj.default_controller(P)
@@ -170,7 +170,7 @@ def run_fit(*, n_trials: int, n_samples: int, seed: int = 0, plants=FIT_PLANTS,
     import jax
 
     import mvem_jax as mj
-    from mvem_jax._fit import fit_parameters
+    from mvem_jax._fit._api import fit_parameters
 
     nominal = mj.EngineParams()
     table = mj.calibrate_feedforward(nominal)

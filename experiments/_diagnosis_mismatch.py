@@ -33,6 +33,8 @@ import math
 
 import numpy as np
 
+import mvem_jax as mj
+
 DT = 0.1
 N_RECORD = 2070
 NOISE = 0.002
@@ -145,7 +147,6 @@ def sensor_lag(y_true, tau_s, dt: float = DT):
 def plant_of(name: str, key):
     """(EngineParams, ModelOptions, sensor lags) of plant `name`; `key` draws the fleet
     member."""
-    import mvem_jax as mj
 
     if name not in PLANTS:
         raise ValueError(f"plant={name!r} is not one of {PLANTS}")
@@ -169,8 +170,7 @@ def make_record(plant: str, key, controller, magnitudes: dict | None, *, n=N_REC
     import jax.numpy as jnp
 
     import fdi
-    import mvem_jax as mj
-    from fdi._closed_loop_fwd import fault_activity, simulate_record
+    from fdi._diagnosis._closed_loop_fwd import fault_activity, simulate_record
 
     k_plant, k_sched, k_noise = jax.random.split(key, 3)
     P, opts, lag = plant_of(plant, k_plant)
@@ -200,7 +200,6 @@ def make_record(plant: str, key, controller, magnitudes: dict | None, *, n=N_REC
 def draw_magnitudes(key) -> dict:
     import jax
 
-    import mvem_jax as mj
 
     u = np.asarray(jax.random.uniform(key, (len(mj.FAULT_NAMES),), minval=MAGNITUDE_RANGE[0],
                                       maxval=MAGNITUDE_RANGE[1]))
@@ -214,7 +213,7 @@ def estimate_windows(P, ctrl, rec, mags: dict | None, start: str, **kw) -> list[
     """Each Table 4 fault estimated in its own window (name and window given) with the
     nominal model `P`; rows with estimate, std, true (0 where `mags` is None)."""
     import fdi
-    from fdi._estimate import estimate_fault, replay_carries
+    from fdi._diagnosis._estimate import estimate_fault, replay_carries
 
     rows = []
     rep = (replay_carries(P, ctrl, rec["throttle"], fuel_offset_kg_s=rec["offset"], dt=DT)
@@ -240,7 +239,6 @@ def run_study(*, n_trials: int, n_calibration: int, seed: int = 0, plants=PLANTS
 
     import jax
 
-    import mvem_jax as mj
 
     P = mj.EngineParams()
     ctrl = mj.default_controller(P)
@@ -295,7 +293,7 @@ def run_study(*, n_trials: int, n_calibration: int, seed: int = 0, plants=PLANTS
             "config": {"n_trials": n_trials, "n_calibration": n_calibration,
                        "plants": list(plants), "starts": list(starts),
                        "fleet_dispersion": FLEET_DISPERSION,
-                       "sensor_lag_s": dict(zip(("speed", "pressure", "temperature", "afr"),
+                       "sensor_lag_s": dict(zip(mj.OUTPUT_NAMES,
                                                 SENSOR_LAG_S)),
                        "magnitudes": f"paper x U{MAGNITUDE_RANGE}", "noise": NOISE,
                        "record": f"Table 4 sequence, {N_RECORD} samples, dt {DT} s, "

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import dataclasses
 
-OUTPUTS = ("speed", "pressure", "temperature", "afr")
+import mvem_jax as mj
+
+OUTPUTS = mj.OUTPUT_NAMES
 UNITS = ("rpm", "bar", "K", "-")
 SPECS = ("paper_text", "paper_16")
 DIVERGED = 10.0  # a free run leaving [-10, 11] in scaled units counts as diverged

@@ -133,7 +133,7 @@ def metric_rows(table: Table, key) -> None:
     import equinox as eqx
 
     import fdi
-    from fdi._rbf import with_metric
+    from fdi._models._rbf import with_metric
 
     data, cfg = table.data, table.cfg
     spec_m = fdi.RegressorSpec(*cfg.metric_spec)

@@ -6,7 +6,7 @@
    throttle (PID on the measured AFR) together with the Jacobian of the independent RBF
    model's residuals (scaled units per unit fault). Each checked against central finite
    differences of the same function; heat maps with the check's error in the titles.
-2. **Fault-size estimation** (`fdi._estimate.estimate_fault`): the paper's Table 4
+2. **Fault-size estimation** (`fdi._diagnosis._estimate.estimate_fault`): the paper's Table 4
    sequence (six 50-sample windows, RAS throttle 20–60°, sensor noise 0.2 %) on the main
    and fresh seeds, each fault estimated in its own window; and sweeps of magnitudes
    (negative ones too) placed in the same windows on fresh seeds. Estimated vs true with
@@ -36,13 +36,15 @@ import time
 
 import numpy as np
 
+import mvem_jax as mj
+
 ANGLES = (20.0, 30.0, 40.0, 50.0, 60.0)
 DT = 0.1
 N_RECORD = 2070  # the Table 4 length; every record shares it (one compiled rollout)
 NOISE = 0.002
 N_TRAJ = 100  # samples of each closed-loop signature run
 TRAJ_ONSET_SAMPLE = 30
-OUTPUTS = ("speed", "pressure", "temperature", "afr")
+OUTPUTS = mj.OUTPUT_NAMES
 
 
 def _sweep_magnitudes(paper: float, quick: bool) -> list[float]:
@@ -70,16 +72,14 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/diff_diagnosis"
 
     import fdi
     import mvem_jax as mj
-    from fdi._closed_loop_fwd import fault_activity, simulate_record
-    from fdi._estimate import estimate_fault, replay_carries
-    from fdi._sensitivity import (
+    from fdi._diagnosis._closed_loop_fwd import fault_activity, simulate_record
+    from fdi._diagnosis._estimate import estimate_fault, replay_carries
+    from fdi._diagnosis._sensitivity import (
         signature_matrix_steady,
         signature_matrix_trajectory,
         steady_outputs,
     )
-    from fdi.commands.reproduce import Config, _check_out_dir
-
-    out = _check_out_dir(out_dir)
+    out = mj.output_dir(out_dir)
     t_all = time.perf_counter()
     timings: dict[str, float] = {}
 
@@ -98,7 +98,7 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/diff_diagnosis"
         cpu[0] = c
 
     P = mj.EngineParams()
-    cfg = Config()
+    cfg = fdi.TrainConfig()
     t = time.perf_counter()
     ctrl = mj.default_controller(P)
     lap("feed-forward table", t)

@@ -102,10 +102,10 @@ def _fig_isolability(out, mats: dict):
 
 
 def _train(quick: bool, seed: int, n_test: int):
-    from fdi.commands.reproduce import Config, train
+    import fdi
 
-    cfg = Config.quick() if quick else Config()
-    return cfg, train(cfg, seed, None, n_test)
+    cfg = fdi.TrainConfig.quick() if quick else fdi.TrainConfig()
+    return cfg, fdi.train_detector(cfg, seed, n_test=n_test)
 
 
 def _confusion(tr, cfg, n_test: int) -> np.ndarray:

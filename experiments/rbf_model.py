@@ -19,7 +19,7 @@ Protocol. All data are closed-loop MVEM runs as the paper's training data: RAS t
   diverge (the linear tail can make the free run unstable).
 
 Variants per lag reading (`paper_text`: u(k-1), y(k-1), y(k-2), 10 regressors;
-`paper_16`: 16 regressors; see `fdi._regressors`), all with 15 hidden units, K-means
+`paper_16`: 16 regressors; see `fdi._models._regressors`), all with 15 hidden units, K-means
 centres and one shared p-nearest width:
 
 - `rls_paper`: RLS as published, mu = 0.98, width factor 1;
@@ -65,7 +65,7 @@ from experiments._rbf_config import OUTPUTS as OUTPUTS
 from experiments._rbf_config import SPECS as SPECS
 from experiments._rbf_config import UNITS as UNITS
 from experiments._rbf_config import Config as Config
-from fdi.commands._report import PAPER_TABLE5 as PAPER_TABLE5  # defined once, there
+from fdi import PAPER_TABLE5 as PAPER_TABLE5
 
 
 def main(*, quick: bool = False, seed: int = 0, out_dir="results/rbf_model",

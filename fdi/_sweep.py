@@ -71,11 +71,13 @@ from jaxtyping import Array, Bool, Float, Int
 
 import mvem_jax as mj
 
-from ._adapt import Adaptation, diagnose_adaptive
-from ._detector import Detector, diagnose
+from ._detection._detector import Detector, diagnose
+from ._detection._thresholds import consecutive_score
+from ._diagnosis._adapt import Adaptation, diagnose_adaptive
 from ._labels import N_CLASSES
-from ._metrics import roc_counts, scenario_metrics
 from ._scenarios import inputs_of, run_scenario
+from ._scoring._metrics import scenario_metrics
+from ._scoring._roc import roc_counts
 from ._sweep_engine import NO_SENSORS, EngineSpec, draw_engines, plant_params, sensor_options
 from ._sweep_host import (  # noqa: F401  (part of this module's interface)
     ROC_SCALES,
@@ -87,7 +89,6 @@ from ._sweep_host import (  # noqa: F401  (part of this module's interface)
     my_chunks,
     padded_chunk_size,
 )
-from ._thresholds import consecutive_score
 
 SCHEDULE_KINDS = ("staircase", "ras", "prbs")
 ROLLOUTS = ("batched", "vmap")

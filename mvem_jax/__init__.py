@@ -39,6 +39,7 @@ from ._vector_field import flows as flows
 from ._vector_field import vector_field as vector_field
 from ._faults import FAULT_NAMES as FAULT_NAMES
 from ._faults import PAPER_MAGNITUDES as PAPER_MAGNITUDES
+from ._faults import MAGNITUDE_RANGE as MAGNITUDE_RANGE
 from ._faults import FaultSet as FaultSet
 from ._faults import fault_index as fault_index
 from ._faults import make_faults as make_faults
@@ -69,6 +70,7 @@ from ._pid import PIDGains as PIDGains
 from ._pid import PIDTerms as PIDTerms
 from ._pid import pid_init as pid_init
 from ._pid import pid_update as pid_update
+from ._schedules import DEFAULT_PRBS_AMPLITUDE_KG_S as DEFAULT_PRBS_AMPLITUDE_KG_S
 from ._schedules import Schedule as Schedule
 from ._schedules import from_trace as from_trace
 from ._schedules import make_schedule as make_schedule
@@ -81,14 +83,17 @@ from ._closed_loop import Controller as Controller
 from ._closed_loop import default_controller as default_controller
 from ._closed_loop import simulate_closed_loop as simulate_closed_loop
 from ._batched import simulate_closed_loop_batch as simulate_closed_loop_batch
-from ._fit import FitResult as FitResult
-from ._fit import fit_parameters as fit_parameters
+from ._fit._api import FitResult as FitResult
+from ._fit._api import fit_parameters as fit_parameters
+from ._fit._data import read_log as read_log
 from ._io import atomic_write as atomic_write
 from ._io import atomic_write_all as atomic_write_all
 from ._io import read_dataset as read_dataset
 from ._io import read_inputs_csv as read_inputs_csv
 from ._io import write_dataset as write_dataset
 from ._io import write_json as write_json
+from ._io import save_figure as save_figure
+from ._io import output_dir as output_dir
 
 
 

@@ -7,6 +7,8 @@ value the caller must use, or the check is dropped).
 
 from __future__ import annotations
 
+import difflib
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -17,6 +19,14 @@ THROTTLE_RANGE_DEG = (15.0, 90.0)
 
 def is_traced(x) -> bool:
     return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(x))
+
+
+def concrete(x) -> np.ndarray | None:
+    """The value of `x` as NumPy if it is known now, `None` if it is a tracer."""
+    try:
+        return np.asarray(x)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
 
 
 def check_range(x, name: str, lo=None, hi=None, *, lo_open=False, unit=""):
@@ -103,3 +113,11 @@ def check_noise_key(noise, key, name: str = "key"):
     if not is_traced(noise):
         check_range(noise, "noise", 0.0, None)
     return noise
+
+
+def did_you_mean(name, allowed, *, cutoff: float = 0.6) -> str:
+    """`"; did you mean 'x'?"` for the closest of `allowed` to `name` (case-insensitive),
+    or `""` when none is close."""
+    lower = {str(a).lower(): a for a in allowed}
+    hit = difflib.get_close_matches(str(name).lower(), list(lower), n=1, cutoff=cutoff)
+    return f"; did you mean {lower[hit[0]]!r}?" if hit else ""

@@ -41,7 +41,10 @@ PAPER_MAGNITUDES: dict[str, float] = {
 N_FAULTS = len(FAULT_NAMES)
 SENSOR_SLICE = slice(0, 4)
 LEAK, INJECTOR = 4, 5
-_MAG_RANGE = (-0.99, 0.99)
+# a fault magnitude f is a signed fraction in this closed range (|f| < 1 keeps every gain
+# 1 + f and every leak share positive)
+MAGNITUDE_RANGE = (-0.99, 0.99)
+_MAG_RANGE = MAGNITUDE_RANGE
 
 
 def fault_index(name: str) -> int:

@@ -16,7 +16,6 @@ to it; a dispersion that would put more than `max_clip` of the draws outside is 
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import math
 from collections.abc import Mapping
 
@@ -24,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._checks import did_you_mean
 from ._params import PARAM_NAMES, EngineParams
 
 DISTRIBUTIONS = ("normal", "uniform")
@@ -120,9 +120,7 @@ def params_axes(params: EngineParams) -> EngineParams:
 
 
 def _did_you_mean(name: str) -> str:
-    lower = {n.lower(): n for n in PARAM_NAMES}
-    hit = difflib.get_close_matches(name.lower(), list(lower), n=1, cutoff=0.6)
-    return f"; did you mean {lower[hit[0]]!r}?" if hit else ""
+    return did_you_mean(name, PARAM_NAMES)
 
 
 def _check_dispersion(dispersion) -> dict[str, float]:

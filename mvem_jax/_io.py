@@ -67,6 +67,49 @@ def atomic_write_all(items) -> list[Path]:
     return paths
 
 
+def output_dir(out_dir, flag: str = "--out") -> Path:
+    """`out_dir` as a writable directory (created if missing), or a `ValueError` naming the
+    flag."""
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"{flag} {str(out)!r}: cannot create the output directory ({e})") \
+            from None
+    if not out.is_dir():
+        raise ValueError(f"{flag} {str(out)!r} is not a directory")
+    probe = out / ".write-test"
+    try:
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise ValueError(f"{flag} {str(out)!r}: the output directory is not writable "
+                         f"({e})") from None
+    return out
+
+
+def save_figure(fig, path, arrays: dict | None = None, *, dpi: int = 110) -> Path:
+    """Save a Matplotlib figure as PNG at `path` and, when `arrays` is given, the plotted
+    arrays beside it (`path` with `.npz`), as one unit (both or neither); closes the figure.
+
+    **Returns:** the PNG's path."""
+    path = Path(path)
+    items = [(path, lambda tmp: fig.savefig(tmp, dpi=dpi, bbox_inches="tight", format="png"))]
+    if arrays is not None:
+        def write_npz(tmp):
+            with open(tmp, "wb") as f:
+                np.savez(f, **{k: np.asarray(v) for k, v in arrays.items()})
+
+        items.append((path.with_suffix(".npz"), write_npz))
+    try:
+        atomic_write_all(items)
+    finally:
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)
+    return path
+
+
 def _umask() -> int:
     umask = os.umask(0)
     os.umask(umask)

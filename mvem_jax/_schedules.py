@@ -32,6 +32,7 @@ from jax import lax
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from ._checks import check_noise_key
+from ._checks import concrete as _concrete
 
 THROTTLE_MIN_DEG = 15.0  # closed plate (docs/engine.md: alpha_0 = 15 deg); beta_1 is invalid below
 THROTTLE_MAX_DEG = 90.0  # wide open
@@ -54,14 +55,6 @@ _RANGE = f"[{THROTTLE_MIN_DEG:g}, {THROTTLE_MAX_DEG:g}] deg"
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-def _concrete(x) -> np.ndarray | None:
-    """The value of `x` as NumPy if it is known now, `None` if it is a tracer."""
-    try:
-        return np.asarray(x)
-    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
-        return None
 
 
 def _as_float(x) -> Array:

@@ -1,4 +1,4 @@
-"""Online adaptation (fdi._adapt), ramp faults (FaultSet.ramp_s) and `mvem-fdi robustness`.
+"""Online adaptation (`fdi.diagnose_adaptive`), ramp faults and `mvem-fdi robustness`.
 
 References are independent of the code under test: RLS with forgetting against a weighted,
 regularised least-squares solve in NumPy; the ramp against its analytic formula; the

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import fdi
-from fdi._classifier import _soft_normalise
+from fdi._models._classifier import _soft_normalise
 
 DIRS = np.array([[1.0, 0, 0], [0, -1.0, 0], [0.6, 0, 0.8]])  # classes 1..3
 

@@ -1,4 +1,4 @@
-"""Detector design (fdi._design): exact FAR calibration, the N-consecutive score against
+"""Detector design (fdi._diagnosis._design): exact FAR calibration, the N-consecutive score against
 `detect`, the smooth surrogate against finite differences, CUSUM designs against
 `fdi.cusum`, and a planted problem where the search must beat the fixed design."""
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import fdi
-from fdi._design import (
+from fdi._diagnosis._design import (
     BandDesign,
     _calibrate,
     _surrogate,
@@ -55,7 +55,7 @@ def test_consecutive_score_matches_detect(n):
     rng = np.random.default_rng(2)
     e_f = jnp.asarray(rng.normal(size=(200, 3)))
     centre, half = jnp.asarray([0.1, -0.2, 0.0]), jnp.asarray([1.0, 0.7, 1.3])
-    s = fdi._thresholds.consecutive_score(e_f, centre - half, centre + half, n)
+    s = fdi._detection._thresholds.consecutive_score(e_f, centre - half, centre + half, n)
     for alpha in (0.5, 1.0, 1.7):
         th = fdi.Thresholds(centre - alpha * half, centre + alpha * half)
         ref = fdi.detect(e_f, th, n).alarm

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import mvem_jax as mj
-from fdi._estimate import estimate_fault, replay_carries
+from fdi._diagnosis._estimate import estimate_fault, replay_carries
 
 N, DT = 150, 0.1
 ONSET, END = 9.95, 14.95  # samples 100..149, the last 50 of the record

@@ -17,7 +17,7 @@ import pytest
 
 import mvem_jax as mj
 from fdi.commands.fit import add_parser
-from mvem_jax._fit import (
+from mvem_jax._fit._api import (
     _residuals,
     fit_parameters,
     make_fit_problem,
@@ -240,8 +240,8 @@ def test_optax_and_accurate_paths(record):
 
 @pytest.mark.slow
 def test_experiment_quick(tmp_path):
-    """`fdi/commands/fit.py` in quick mode: its numbers, its files."""
-    from fdi.commands.fit import main
+    """`experiments/fit_params.py` in quick mode: its numbers, its files."""
+    from experiments.fit_params import main
 
     out = main(quick=True, out_dir=tmp_path)
     assert out["summary"]["noise_free_within_2pct"] == {"multiple_shooting": True}

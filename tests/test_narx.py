@@ -69,7 +69,7 @@ def test_presets():
     text, p16 = RegressorSpec.preset("paper_text"), RegressorSpec.preset("paper_16")
     assert text.n_regressors(2, 4) == 10 and text.max_lag == 2
     assert p16.n_regressors(2, 4) == 16 and p16.max_lag == 3
-    assert fdi._regressors.as_spec("paper_16") == p16
+    assert fdi._models._regressors.as_spec("paper_16") == p16
     with pytest.raises(ValueError, match="spec"):
         RegressorSpec.preset("paper_17")
     with pytest.raises(ValueError, match="output_lags"):

@@ -217,7 +217,7 @@ def test_batch_equals_vmap(linear):
 
 
 def test_metric_default_off_and_identity():
-    from fdi._rbf import with_metric
+    from fdi._models._rbf import with_metric
 
     rng = np.random.default_rng(5)
     net, _ = _random_net(rng, per_unit=True)

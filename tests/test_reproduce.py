@@ -123,7 +123,7 @@ def test_report_and_figures_written(run):
     for r, o in zip(rows, ("speed", "pressure", "temperature", "afr")):
         cells = [c.strip() for c in r.split("|")[2:-1]]
         assert float(cells[0]) == pytest.approx(m["model"]["mae_scaled"][o], abs=5e-5)
-        assert float(cells[-1]) == reproduce.PAPER_TABLE5[o]
+        assert float(cells[-1]) == fdi.PAPER_TABLE5[o]
     assert not [p for p in os.listdir(out) if p.endswith(".tmp")]
 
 

@@ -14,8 +14,8 @@ import pytest
 
 import fdi
 import mvem_jax as mj
-from fdi._closed_loop_fwd import fault_activity, simulate_record
-from fdi._sensitivity import (
+from fdi._diagnosis._closed_loop_fwd import fault_activity, simulate_record
+from fdi._diagnosis._sensitivity import (
     _jacobian,
     signature_matrix_steady,
     signature_matrix_trajectory,

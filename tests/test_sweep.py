@@ -30,7 +30,7 @@ import pytest
 
 import fdi
 import mvem_jax as mj
-from fdi._detector_io import (
+from fdi._detection._detector_io import (
     DetectorFormatError,
     DetectorNotFoundError,
     load_detector,
@@ -352,18 +352,18 @@ def test_summary_from_rows(single_run):
 def test_rerun_is_bit_identical_and_detector_cache(tiny, single_run, monkeypatch, tmp_path):
     """Same config and seed -> the same bytes; `train = "reproduce"` trains once, caches
     the detector in DIR/detector/ and reuses it."""
-    from fdi.commands import reproduce
+    import fdi
 
     calls = []
 
     class Trained:
         detector = tiny["det"]
 
-    def fake_train(cfg, seed=0, stages=None, n_test=0):
+    def fake_train(cfg, seed=0, *, progress=None, n_test=0):
         calls.append((cfg.dt, seed))
         return Trained()
 
-    monkeypatch.setattr(reproduce, "train", fake_train)
+    monkeypatch.setattr(fdi, "train_detector", fake_train)
     config = tmp_path / "train.toml"
     config.write_text(CONFIG.format(detector='train = "reproduce"\nquick = true'))
     out = tmp_path / "out"

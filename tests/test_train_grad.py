@@ -9,7 +9,7 @@ import pytest
 from synthetic_system import _ras, dataset, scaled_mae, simulate  # noqa: F401
 
 from fdi import fit_narx_rls, init_narx, predict_independent, simulation_loss, train_narx_grad
-from fdi._train_grad import _loss, _setup
+from fdi._models._train_grad import _loss, _setup
 
 # ---------------------------------------------------------------------------------------
 # the same synthetic 2-input 2-output system as test_narx.py
@@ -192,7 +192,7 @@ def test_output_weights(rls_model, data):
 
 def test_metric_trains_and_round_trips(rls_model, data, tmp_path):
     from fdi import load_model, save_model
-    from fdi._rbf import with_metric
+    from fdi._models._rbf import with_metric
 
     (u, y), (uv, yv) = data
     start = eqx.tree_at(lambda m: m.net, rls_model, with_metric(rls_model.net, "full"))

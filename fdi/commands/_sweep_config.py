@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-DEFAULT_NOISE = 0.002  # reproduce.Config.noise
+DEFAULT_NOISE = 0.002  # fdi.TrainConfig.noise
 DEFAULT_PRBS_AMPLITUDE = 5e-5  # kg/s, mvem_jax's default PRBS on the fuel
 MAG_RANGE = (-0.99, 0.99)
 LEAK_RANGE = (0.0, 0.99)
@@ -231,7 +231,7 @@ def _adapt(t, samples: int, warmup: int | None, where: str = "[adapt]"):
     """The checked `[adapt]` table: (forgetting, hold_off, learn, p0, features), the
     settings of `fdi.Adaptation`, and the warm-up it implies (the learning samples are
     never scored: `warmup_samples` defaults to `learn_samples` and may not be less)."""
-    from fdi._adapt import FEATURES, Adaptation
+    from fdi._diagnosis._adapt import FEATURES, Adaptation
 
     if not isinstance(t, dict):
         raise SweepConfigError(f"{where} must be a table")
@@ -381,7 +381,7 @@ def parse_config(raw: dict, path: Path | None = None, *, check_model: bool = Tru
         model = Path(det["model"]).expanduser()
         if not model.is_absolute() and path is not None:
             model = path.parent / model
-        from fdi._detector_io import read_detector_meta
+        from fdi._detection._detector_io import read_detector_meta
 
         try:
             if check_model:

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-DETECTOR_FILES = ("detector.json", "detector.eqx")  # fdi._detector_io's two files
+DETECTOR_FILES = ("detector.json", "detector.eqx")  # fdi._detection._detector_io's two files
 
 
 class ProcessLostError(RuntimeError):
@@ -139,7 +139,7 @@ def broadcast_bytes(data: bytes | None, what: str) -> bytes:
 
 def share_detector(det, info: dict | None, process_id: int):
     """Process 0's detector on every process: `(detector, info)` (module docstring)."""
-    from fdi._detector_io import load_detector, read_detector_meta
+    from fdi._detection._detector_io import load_detector, read_detector_meta
 
     payload = None
     if process_id == 0:

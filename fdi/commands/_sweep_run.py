@@ -12,6 +12,9 @@ import math
 import time
 from pathlib import Path
 
+import fdi
+import mvem_jax as mj
+
 from ._sweep_config import SweepConfig, SweepConfigError, check_memory, load_config
 from ._sweep_out import SummaryAccumulator, csv_columns, csv_rows
 
@@ -28,17 +31,13 @@ class PartsIncompleteError(RuntimeError):
 
 def _train_meta(cfg: SweepConfig) -> dict:
     import mvem_jax as mj
-
-
     rc = _reproduce_config(cfg)
     return {"train": "reproduce", "quick": cfg.detector["quick"], "seed": cfg.detector["seed"],
             "dt": cfg.dt, "config": dataclasses.asdict(rc), "version": mj.__version__}
 
 
 def _reproduce_config(cfg: SweepConfig):
-    from . import reproduce
-
-    base = reproduce.Config.quick() if cfg.detector["quick"] else reproduce.Config()
+    base = fdi.TrainConfig.quick() if cfg.detector["quick"] else fdi.TrainConfig()
     return dataclasses.replace(base, dt=cfg.dt)
 
 
@@ -49,7 +48,7 @@ def _json_roundtrip(x):
 def get_detector(cfg: SweepConfig, out: Path, *, verbose: bool = True):
     """The detector and where it lives: `(detector, info)`; trains and caches it in
     `out/detector/` for `train = "reproduce"` (reused when its metadata match)."""
-    from fdi._detector_io import load_detector, read_detector_meta, save_detector
+    from fdi._detection._detector_io import load_detector, read_detector_meta, save_detector
 
     if "model" in cfg.detector:
         det, meta = load_detector(cfg.detector["model"])
@@ -77,13 +76,12 @@ def get_detector(cfg: SweepConfig, out: Path, *, verbose: bool = True):
         if verbose:
             print(f"detector: reusing {where}", flush=True)
         return hit[0], dict(hit[1], cached=True)
-    from . import reproduce
 
     if verbose:
         print(f"detector: training as `reproduce` ({'quick' if want['quick'] else 'full'} "
               f"config, seed {want['seed']}) ...", flush=True)
     t = time.perf_counter()
-    tr = reproduce.train(_reproduce_config(cfg), cfg.detector["seed"])
+    tr = fdi.train_detector(_reproduce_config(cfg), cfg.detector["seed"])
     save_detector(where, tr.detector, want)
     if verbose:
         print(f"detector: trained in {time.perf_counter() - t:.1f} s, saved to {where}",
@@ -215,14 +213,13 @@ def run(config_path, out_dir, *, num_processes: int = 1, process_id: int = 0,
     from fdi import _sweep
 
     from . import _sweep_dist as dist
-    from . import reproduce
     from ._sweep_store import ChunkStore
 
     t_start = time.perf_counter() if t_start is None else t_start
     multi = num_processes > 1 and not merge_only
     lead = process_id == 0
     cfg = load_config(config_path, check_model=lead or not multi)
-    out = reproduce._check_out_dir(out_dir)
+    out = mj.output_dir(out_dir)
     if multi:
         dist.check_same(json.dumps(cfg.as_dict(), sort_keys=True), "config")
     devices = jax.local_devices()

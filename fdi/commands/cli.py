@@ -5,9 +5,16 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import re
 import sys
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+import mvem_jax as mj
 
 from ._argtypes import SEED, integer, real
 
@@ -52,7 +59,7 @@ def _fault_json(spec: dict) -> dict:
 
 
 def _check_out(out: Path, arg: str = "--out", suffixes=(".csv", ".npz")) -> None:
-    import os
+
 
     if out.suffix not in suffixes:
         raise ValueError(f"{arg} {str(out)!r}: the suffix must be {' or '.join(suffixes)}")
@@ -64,7 +71,7 @@ def _check_out(out: Path, arg: str = "--out", suffixes=(".csv", ".npz")) -> None
 
 def cmd_calibrate(args) -> int:
     _x64()
-    import mvem_jax as mj
+
 
     table = mj.calibrate_feedforward(mj.EngineParams())
     rows = []
@@ -84,11 +91,10 @@ def cmd_calibrate(args) -> int:
 
 def cmd_simulate(args) -> int:
     _x64()
-    import jax
-    import jax.numpy as jnp
 
-    import mvem_jax as mj
-    from mvem_jax import _schedules
+
+
+
 
     out = Path(args.out)
     _check_out(out)
@@ -128,7 +134,7 @@ def cmd_simulate(args) -> int:
         sched = mj.make_schedule(args.schedule, k_sched, n)
         meta.update(loop="closed", schedule=args.schedule, samples=sched.n_samples,
                     schedule_defaults={"prbs_amplitude_kg_s":
-                                       _schedules.DEFAULT_PRBS_AMPLITUDE_KG_S})
+                                       mj.DEFAULT_PRBS_AMPLITUDE_KG_S})
         traj = mj.simulate_closed_loop(
             params, _controller(mj, params, args.gains), sched.throttle_deg,
             fuel_offset_kg_s=sched.fuel_offset_kg_s, dt=args.dt, faults=faults,
@@ -195,7 +201,6 @@ COMMON_TYPES = {  # checked types for plain `type=int` arguments of those sub-co
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     """Defaults shown (except None/False); descriptions wrapped per paragraph, and
     paragraphs with indented lines (lists) printed as written."""
-
     def _get_help_string(self, action):
         text = action.help or ""
         default = action.default
@@ -215,14 +220,13 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
 class Parser(argparse.ArgumentParser):
     """An `ArgumentParser` whose sub-commands show their defaults (`HelpFormatter`)."""
-
     def __init__(self, *args, **kwargs):
         kwargs.setdefault("formatter_class", HelpFormatter)
         super().__init__(*args, **kwargs)
 
 
 def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
+
 
     try:
         return version("mvem-fdi")
@@ -305,8 +309,6 @@ def _fill_help(sub) -> None:
     left them out."""
     helps = {a.dest: a.help for a in sub._choices_actions}
     for name, parser in sub.choices.items():
-        if parser.description:  # internal tracker references are no help to a user
-            parser.description = re.sub(r"\s*\(issues? \d+[^)]*\)", "", parser.description)
         if not parser.description and helps.get(name):
             text = helps[name]
             parser.description = text[0].upper() + text[1:] + ("" if text.endswith(".")
@@ -332,7 +334,3 @@ def main(argv=None) -> int:
     except RuntimeError as e:
         print(f"mvem-fdi {args.command}: failed: {e}", file=sys.stderr)
         return 1
-
-
-if __name__ == "__main__":
-    sys.exit(main())

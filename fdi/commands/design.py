@@ -31,9 +31,14 @@ import json
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-OUTPUTS = ("speed", "pressure", "temperature", "afr")
+import fdi
+import mvem_jax as mj
+
+OUTPUTS = mj.OUTPUT_NAMES
 N_SAMPLES = 600
 ONSET = 250
 DURATION = 150
@@ -45,9 +50,6 @@ TARGET_SWEEP = (0.0, 0.0005, 0.001, 0.002, 0.005, 0.01)
 def _sweep(P, ctrl, cfg, base_seed: int, per_cell: int, n_free: int, quick: bool):
     """(raw residual inputs) trajectories of one sweep: faults × fractions × seeds plus
     fault-free scenarios; returns (batch description rows, trajectories)."""
-    import fdi
-    import mvem_jax as mj
-
     rows, faults, seeds = [], [], []
     fractions = FRACTIONS[1:] if quick else FRACTIONS
     s = base_seed
@@ -72,23 +74,20 @@ def _sweep(P, ctrl, cfg, base_seed: int, per_cell: int, n_free: int, quick: bool
 
 def main(*, quick: bool = False, seed: int = 0, out_dir="results/detector_design",
          verbose: bool = True) -> dict:
-    import jax
+
 
     jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
 
-    import fdi
-    from fdi import _design as D
 
-    from .reproduce import Config, Stages, train
+
 
     log = print if verbose else (lambda *a, **k: None)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    cfg = Config(classifier_hidden=(50,), extra_seeds=0, compare_paper_settings=False,
-                 **({"kmeans_restarts": 2} if quick else {}))
-    tr = train(cfg, seed, Stages([], verbose=False))
+    cfg = fdi.TrainConfig(classifier_hidden=(50,), extra_seeds=0, compare_paper_settings=False,
+                          **({"kmeans_restarts": 2} if quick else {}))
+    tr = fdi.train_detector(cfg, seed)
     det = tr.detector
     log(f"detector trained ({time.perf_counter() - t_start:.1f} s)")
 
@@ -104,31 +103,31 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/detector_design
                                f"{[rows[i] for i in np.flatnonzero(~ok)][:5]}")
         u = fdi.inputs_of(trajs)
         diag = jax.jit(jax.vmap(lambda u, y: fdi.diagnose(det, u, y)))(u, trajs.y_meas)
-        sets[role] = (rows, D.design_set(diag.raw, trajs.label, dt=cfg.dt, warmup=cfg.warmup,
+        sets[role] = (rows, fdi.design_set(diag.raw, trajs.label, dt=cfg.dt, warmup=cfg.warmup,
                                          grace=cfg.grace))
         log(f"{role} sweep: {len(rows)} scenarios x {N_SAMPLES} samples "
             f"({time.perf_counter() - t0:.1f} s)")
     val, test = sets["validation"][1], sets["held_out"][1]
 
-    designs = {"fixed (reproduce)": D.BandDesign(det.mu, det.thresholds, det.n_consecutive),
-               "paper bands": D.BandDesign(jnp.asarray(cfg.filter_mu), fdi.paper_thresholds(),
+    designs = {"fixed (reproduce)": fdi.BandDesign(det.mu, det.thresholds, det.n_consecutive),
+               "paper bands": fdi.BandDesign(jnp.asarray(cfg.filter_mu), fdi.paper_thresholds(),
                                            1)}
-    f_val = D.evaluate(designs["fixed (reproduce)"], val)
+    f_val = fdi.evaluate_design(designs["fixed (reproduce)"], val)
     target = SAFETY * f_val["far"]
     timings = {}
     t0 = time.perf_counter()
-    roc = D.design_roc(val, target)
+    roc = fdi.design_roc(val, target)
     timings["roc_search_s"] = time.perf_counter() - t0
     designs["ROC search"] = roc.design
     t0 = time.perf_counter()
-    grad = D.design_gradient(val, target, init=roc.design, steps=60 if quick else 300)
+    grad = fdi.design_gradient(val, target, init=roc.design, steps=60 if quick else 300)
     timings["gradient_s"] = time.perf_counter() - t0
     designs["gradient"] = grad.design
-    grad_tdr = D.design_gradient(val, target, init=roc.design, steps=60 if quick else 300,
+    grad_tdr = fdi.design_gradient(val, target, init=roc.design, steps=60 if quick else 300,
                                  objective="tdr")
     designs["gradient (TDR objective)"] = grad_tdr.design
     t0 = time.perf_counter()
-    cus = D.design_cusum(val, target)
+    cus = fdi.design_cusum(val, target)
     timings["cusum_s"] = time.perf_counter() - t0
     designs["CUSUM"] = cus.design
     log(f"designs: ROC {timings['roc_search_s']:.1f} s, gradient {timings['gradient_s']:.1f} "
@@ -137,13 +136,14 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/detector_design
 
     results = {}
     for name, d in designs.items():
-        results[name] = {"validation": D.evaluate(d, val), "held_out": D.evaluate(d, test),
+        results[name] = {"validation": fdi.evaluate_design(d, val),
+                         "held_out": fdi.evaluate_design(d, test),
                          "parameters": _describe(d)}
     # the trade-off curve of the ROC search on held-out data, one point per budget
     curve = []
     for tgt in TARGET_SWEEP:
-        d = D.design_roc(val, tgt).design
-        ho = D.evaluate(d, test)
+        d = fdi.design_roc(val, tgt).design
+        ho = fdi.evaluate_design(d, test)
         curve.append({"target_far": tgt, "mu": float(d.mu), "n_consecutive": d.n_consecutive,
                       "held_out_far": ho["far"], "held_out_penalised_delay_s":
                       ho["penalised_delay_s"], "held_out_mean_delay_s": ho["mean_delay_s"],
@@ -182,9 +182,9 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/detector_design
 
 
 def _describe(d) -> dict:
-    from fdi._design import BandDesign
 
-    if isinstance(d, BandDesign):
+
+    if isinstance(d, fdi.BandDesign):
         return {"kind": "bands", "mu": float(d.mu), "n_consecutive": d.n_consecutive,
                 "lower": np.asarray(d.thresholds.lower).tolist(),
                 "upper": np.asarray(d.thresholds.upper).tolist()}
@@ -213,7 +213,7 @@ def _fmt(v, f="{:.3f}"):
 
 
 def _markdown(m) -> str:
-    import mvem_jax as mj
+
 
     p = m["protocol"]
     lines = [
@@ -262,7 +262,7 @@ def _figure(path: Path, results: dict, curve: list) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    import mvem_jax as mj
+
 
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.2))
     names = list(results)
@@ -310,14 +310,3 @@ def add_parser(subparsers):
 def cmd_design(args) -> int:
     main(quick=args.quick, seed=args.seed, out_dir=args.out)
     return 0
-
-
-if __name__ == "__main__":
-    import argparse
-
-    ap = argparse.ArgumentParser(prog="python -m fdi.commands.design",
-                                 description=__doc__.split("\n")[0])
-    sub = ap.add_subparsers(dest="command", required=True)
-    add_parser(sub)
-    a = ap.parse_args(["design", *__import__("sys").argv[1:]])
-    raise SystemExit(a.func(a))

@@ -23,7 +23,13 @@ import dataclasses
 import time
 from pathlib import Path
 
+import equinox as eqx
+import jax
 import numpy as np
+from tqdm.auto import tqdm
+
+import fdi
+import mvem_jax as mj
 
 DISPERSION_LEVELS = (0.0, 0.01, 0.02, 0.05, 0.10)
 # Relative std of each dispersed parameter at a level = the level. Engine-to-engine
@@ -38,7 +44,6 @@ _TAG_FLEET, _TAG_EVAL, _TAG_MISMATCH, _TAG_RAMP = 7_000_001, 7_000_002, 7_000_00
 @dataclasses.dataclass(frozen=True)
 class Config:
     """Every choice of the study (written into robustness.json)."""
-
     n_engines: int = 48  # engines per group (each: one Table 4 sequence + one fault-free run)
     dt: float = 0.1  # s
     noise: float = 0.002  # relative sensor-noise std (as the detector's training data)
@@ -72,9 +77,9 @@ def _simulate(P_batch, ctrl, keys, faults, cfg: Config, options):
 
 
 def _simulate_batch(P_batch, ctrl, keys, faults, n, dt, noise, options):
-    import jax
 
-    import mvem_jax as mj
+
+
 
     def inputs(key):  # as fdi.run_scenario draws them: the key splits (schedule, noise)
         k_sched, k_noise = jax.random.split(key)
@@ -90,7 +95,7 @@ def _simulate_batch(P_batch, ctrl, keys, faults, n, dt, noise, options):
 
 def _simulate_jit(*args):
     # one compiled program per (shapes, n, dt, noise, options) for the whole process
-    import equinox as eqx
+
 
     global _SIM_JIT
     if _SIM_JIT is None:
@@ -102,8 +107,8 @@ _SIM_JIT = None
 
 
 def _table4(cfg: Config, dtype=None):
-    import fdi
-    import mvem_jax as mj
+
+
 
     shift = cfg.learn
     return mj.make_faults({name: (mj.PAPER_MAGNITUDES[name], (k + shift - 0.5) * cfg.dt,
@@ -112,17 +117,17 @@ def _table4(cfg: Config, dtype=None):
 
 
 def _ramp(name: str, cfg: Config):
-    import mvem_jax as mj
+
 
     return mj.make_faults({name: (mj.PAPER_MAGNITUDES[name], (cfg.ramp_onset - 0.5) * cfg.dt,
                                   np.inf, cfg.ramp_s)})
 
 
 def _detectors(det, cfg: Config):
-    import equinox as eqx
-    import jax
 
-    import fdi
+
+
+
 
     ad = fdi.Adaptation(cfg.forgetting, cfg.hold_off, cfg.learn, cfg.p0, cfg.features)
     nominal = eqx.filter_jit(jax.vmap(lambda u, y: (lambda d: (d.alarm, d.decision))(
@@ -135,8 +140,6 @@ def _detectors(det, cfg: Config):
 def _score(alarm, decision, labels, n_seq: int, cfg: Config) -> dict:
     """Metrics of one detector on a group: the first `n_seq` runs are Table 4 sequences,
     the rest fault-free runs."""
-    import fdi
-
     W = cfg.learn
     seqs = [fdi.summarise_scenario(alarm[j], labels[j], dt=cfg.dt, warmup=W, grace=cfg.grace,
                                    decision=decision[j]) for j in range(n_seq)]
@@ -156,11 +159,6 @@ def _score(alarm, decision, labels, n_seq: int, cfg: Config) -> dict:
 
 def _group(det_fns, P_batch, ctrl, key, cfg: Config, options) -> dict:
     """One group of engines: a Table 4 sequence and a fault-free run per engine."""
-    import jax
-
-    import fdi
-    import mvem_jax as mj
-
     n = cfg.n_engines
     faults = fdi._scenarios.stack_faults([_table4(cfg)] * n + [mj.no_faults()] * n)
     P2 = jax.tree.map(lambda x: np.concatenate([x, x]), P_batch)
@@ -174,10 +172,10 @@ def _group(det_fns, P_batch, ctrl, key, cfg: Config, options) -> dict:
 
 
 def _ramp_group(det_fns, P_batch, ctrl, key, cfg: Config) -> dict:
-    import jax
 
-    import fdi
-    import mvem_jax as mj
+
+
+
 
     m = cfg.n_ramp_engines
     names = list(mj.FAULT_NAMES)
@@ -212,7 +210,7 @@ def _ramp_group(det_fns, P_batch, ctrl, key, cfg: Config) -> dict:
 
 
 def _options(kw):
-    import mvem_jax as mj
+
 
     return mj.ModelOptions(**kw)
 
@@ -223,7 +221,7 @@ def _figure(out: Path, result: dict) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    import mvem_jax as mj
+
 
     levels = result["levels"]
     x = [100 * lv["dispersion"] for lv in levels]
@@ -270,28 +268,23 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/robustness",
     the nominal one with `reproduce`'s `train` (quick settings with `quick`).
 
     **Returns:** the result dict (also written to `robustness.json`)."""
-    import jax
-
     jax.config.update("jax_enable_x64", True)
-    from tqdm.auto import tqdm
 
-    import fdi
-    import mvem_jax as mj
 
-    from .reproduce import Config as ReproduceConfig
-    from .reproduce import _check_out_dir, _data_roles, train
 
-    out = _check_out_dir(out_dir)
+
+
+    out = mj.output_dir(out_dir)
     cfg = config or (Config.quick() if quick else Config())
     t0 = time.perf_counter()
-    rcfg = ReproduceConfig.quick() if quick else ReproduceConfig()
+    rcfg = fdi.TrainConfig.quick() if quick else fdi.TrainConfig()
     if detector_dir is None:
         if verbose:
-            print("training the nominal detector (reproduce's train, "
+            print("training the nominal detector (fdi.train_detector, "
                   f"{'quick' if quick else 'full'} settings) ...", flush=True)
-        det = train(rcfg, seed).detector
-        det_info = {"source": "trained by reproduce.train", "reproduce_quick": bool(quick),
-                    "seed": int(seed), "data_roles": _data_roles(rcfg, seed, 0)}
+        det = fdi.train_detector(rcfg, seed).detector
+        det_info = {"source": "trained by fdi.train_detector", "reproduce_quick": bool(quick),
+                    "seed": int(seed), "data_roles": fdi.data_roles(rcfg, seed, 0)}
     else:
         det, meta = fdi.load_detector(detector_dir)
         det_info = {"source": f"loaded from {detector_dir}", "meta": meta}
@@ -408,11 +401,3 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def cmd_robustness(args) -> int:
     main(quick=args.quick, seed=args.seed, out_dir=args.out, detector_dir=args.detector)
     return 0
-
-
-if __name__ == "__main__":
-    import sys
-
-    from .cli import main as cli_main
-
-    sys.exit(cli_main(["robustness", *sys.argv[1:]]))

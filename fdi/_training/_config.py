@@ -1,0 +1,132 @@
+"""The configuration of detector training and the seeds of its data roles."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+# Magnitude factors (on Table 3's) of the classifier's training runs: both signs, never the
+# factors it is evaluated on (1/2, 1, 3/2, -1, 3). The leak only grows air (no negative leak).
+TRAIN_FACTORS = (-2.5, -1.25, -0.75, -0.35, 0.35, 0.75, 1.25, 2.5)
+# Evaluation sequences at magnitudes the classifier was not trained at (factor on Table 3's).
+UNSEEN = {"half": 0.5, "paper": 1.0, "x1.5": 1.5, "flipped": -1.0, "large": 3.0}
+UNSEEN_SHIFT = 75  # samples added to every Table 4 onset in the unseen sequences
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Every choice of detector training (written into `metrics.json` and `train.json`).
+
+    Lengths are in samples of `dt` seconds; `noise` is the relative std of the sensor noise.
+    """
+
+    n_samples: int = 2070  # per long data set (the paper's 2070)
+    dt: float = 0.1  # s
+    noise: float = 0.002  # relative sensor-noise std
+    prbs_amplitude: float = 5e-5  # kg/s on the fuel of the modelling data (paper section 1)
+    hidden: int = 15  # model RBF units (paper: 15)
+    model_candidates: tuple[tuple[str, float], ...] = (
+        ("paper_text", 5.0), ("paper_text", 3.0), ("paper_text", 8.0),
+        ("i12_o12", 3.0))  # (lags, width factor); i12_o12 x5, x8 diverge in the free run
+    linear: bool = True  # a linear tail y = Wφ + A·x + b (False = the paper's pure RBF)
+    rls_mu: float = 1.0  # model RLS forgetting factor (the paper's 0.98 is reported too)
+    filter_mu: float = 0.9  # eq. 16 low-pass constant
+    warmup: int = 50  # samples not scored at the start (filters and model settle)
+    grace: int = 50  # fault-free samples after each fault not scored as false alarms
+    n_consecutive: int = 3  # samples outside the band before an alarm
+    band_rule: str = "conformal"  # or "quantile" (the quantile rule, always reported beside)
+    target_far: float = 1e-3  # per-sample FAR the conformal bound is held to
+    # fault-free calibration runs; with n >= (1 - t)/t = 999 no calibration score may exceed
+    # the scale, so the bands are the calibration maximum
+    n_calibration: int = 1000
+    n_holdout: int = 400  # fresh short fault-free runs that check the bound
+    short_samples: int = 400  # length of calibration, hold-out and classifier runs
+    quantile: float = 0.999  # band shape: quantile of fault-free filtered residuals...
+    margin: float = 0.1  # ...plus this relative margin
+    n_shape: int = 3  # fault-free long runs that set the band shape
+    classifier_hidden: tuple[int, ...] = (50, 150, 250)  # candidates (the paper's; it chose 250)
+    classifier_features: tuple[str, ...] = ("raw", "direction")  # multi-magnitude variants
+    classifier_onset: int = 100  # sample at which each classifier run's fault starts
+    classifier_no_fault_runs: int = 4
+    isolation_threshold: float = 0.1  # paper
+    extra_seeds: int = 20  # fresh realisations of the Table 4 sequence (robustness block)
+    unseen_seeds: int = 3  # realisations per unseen-magnitude kind
+    kmeans_restarts: int = 4
+    compare_paper_settings: bool = True  # also fit μ = 0.98 and the 16-input reading
+
+    def __post_init__(self):
+        if self.band_rule not in ("conformal", "quantile"):
+            raise ValueError(f"band_rule must be 'conformal' or 'quantile', got "
+                             f"{self.band_rule!r}")
+
+    @property
+    def spec(self) -> str:
+        """The first model candidate's lags (for studies that fit one model)."""
+        return self.model_candidates[0][0]
+
+    @property
+    def width_scale(self) -> float:
+        """The first model candidate's width factor."""
+        return self.model_candidates[0][1]
+
+    @classmethod
+    def quick(cls) -> TrainConfig:
+        """A smaller configuration for smoke runs (one model candidate, fewer classifiers
+        and realisations)."""
+        return cls(classifier_hidden=(50,), extra_seeds=4, unseen_seeds=1, kmeans_restarts=2,
+                   model_candidates=(("paper_text", 5.0),), n_holdout=200,
+                   classifier_features=("direction",), compare_paper_settings=False)
+
+
+TRAIN_STAGES = ("calibrate feed-forward table", "simulate closed-loop data (batched kernel)",
+                "train independent RBF model (RLS)", "residuals of every run",
+                "bands from fault-free data (conformal)", "train fault classifiers")
+
+
+class StageLog:
+    """A progress display: one line per stage with its wall time (`times` keeps them)."""
+
+    def __init__(self, names, verbose=True):
+        self.names, self.verbose, self.times, self._t = list(names), verbose, {}, None
+        self._i = 0
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def start(self, name):
+        self._i += 1
+        self._name, self._t = name, time.perf_counter()
+        if self.verbose:
+            print(f"[{self._i}/{len(self.names)}] {name} ...", end="", flush=True)
+
+    def done(self, note=""):
+        dt = time.perf_counter() - self._t
+        self.times[self._name] = dt
+        if self.verbose:
+            print(f" {dt:5.1f} s{('  ' + note) if note else ''}", flush=True)
+
+
+def data_roles(cfg: TrainConfig, seed: int, n_test: int) -> dict:
+    """Which seeds each data role draws (as written into `metrics.json`)."""
+    base = 1000 * int(seed)
+    return {
+        "model training": f"seed {base + 1} (noise-free outputs)",
+        "model selection (lags, width factor)": f"seed {base + 2}",
+        "Table 5 MAE (test)": f"seed {base + 3}",
+        "band shape (quantile rule)": f"seeds {base + 30}..{base + 29 + cfg.n_shape}",
+        "band scale (conformal calibration)":
+            f"seeds {base + 10_000}..{base + 9_999 + cfg.n_calibration}",
+        "bound check (hold-out)": f"seeds {base + 20_000}..{base + 19_999 + cfg.n_holdout}",
+        "classifier training": f"seeds from {base + 40_000}",
+        "classifier choice (variant, hidden units)": f"seeds from {base + 50_000}",
+        "Table 4 sequences (headline, robustness)": f"seeds {base + 100}..{base + 99 + n_test}",
+        "fault-free FAR": f"seeds {base + 200}..{base + 199 + n_test}",
+        "unseen magnitudes and onsets": f"seeds from {base + 300}",
+        "note": "no choice was made on the Table 4, fault-free, hold-out or unseen seeds",
+    }
+
+# The paper's Table 5: free-run MAE of its 15-unit independent model, outputs scaled to [0, 1]
+PAPER_TABLE5 = {"speed": 0.0038, "pressure": 0.0942, "temperature": 0.0027, "afr": 0.029}

@@ -1,0 +1,182 @@
+"""`train_detector`: the detector of `mvem-fdi reproduce`, trained end to end, with every
+choice's record and the data behind it."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import mvem_jax as mj
+
+from .._detection._detector import Detector, diagnose
+from .._detection._thresholds import Thresholds
+from .._scenarios import inputs_of
+from ._bands import fit_bands
+from ._classify import fit_classifiers
+from ._config import TRAIN_STAGES, StageLog, TrainConfig
+from ._model import fit_model
+from ._plans import scenario_plans, simulate_plan
+
+
+class TrainedDetector(eqx.Module):
+    """A trained `fdi.Detector` with everything behind it.
+
+    **Fields:**
+    - `detector`: the `fdi.Detector` (model, bands, classifier, filter and alarm rule).
+    - `config`, `seed`: the `TrainConfig` and the seed it was trained with.
+    - `params`, `table`, `controller`: the engine, its feed-forward table and the ECU.
+    - `model`, `model_info`: the independent model and its record (candidates, selection
+      and test seeds, Table 5 MAEs).
+    - `thresholds`, `quantile_bands`, `calibration`: the bands in use, the quantile-rule
+      bands, and the conformal calibration (`fdi.BandCalibration`).
+    - `classifier`, `classifiers`, `classifier_comparison`, `classifier_chosen`: the chosen
+      classifier, every variant by name, their record, and the chosen variant's name.
+    - `plan`, `role`, `trajs`, `labels`: the long runs (plan rows, index by role name, the
+      batched trajectories, per-sample class labels); `short_plan`, `srole`,
+      `labels_short`: the same for the short runs.
+    - `U`, `Y`: the long runs' inputs `(B, N, 2)` and measured outputs `(B, N, 4)`.
+    - `raw`, `filtered`, `raw_short`, `filtered_short`: residuals and filtered residuals of
+      every run under the trained model, `(B, N, 4)`.
+    - `closed_loop`: the staircase start-up runs of the closed loop (steady and empty-film
+      starts), a batched `mvem_jax.Trajectory` of two.
+    """
+
+    detector: Detector
+    config: TrainConfig = eqx.field(static=True)
+    seed: int = eqx.field(static=True)
+    params: mj.EngineParams
+    table: Any
+    controller: Any
+    model: Any
+    model_info: dict
+    thresholds: Thresholds
+    quantile_bands: Thresholds
+    calibration: Any
+    classifier: Any
+    classifiers: dict
+    classifier_comparison: dict
+    classifier_chosen: str = eqx.field(static=True)
+    plan: list
+    role: dict
+    trajs: Any
+    labels: np.ndarray
+    short_plan: list
+    srole: dict
+    labels_short: np.ndarray
+    U: Any
+    Y: Any
+    raw: np.ndarray
+    filtered: np.ndarray
+    raw_short: np.ndarray
+    filtered_short: np.ndarray
+    closed_loop: Any
+
+    @property
+    def hidden_classifier(self) -> int:
+        """Hidden units of the chosen classifier."""
+        return self.classifier_comparison[self.classifier_chosen]["hidden"]
+
+    @property
+    def classifier_scores(self) -> dict:
+        """Validation accuracy of the chosen classifier by hidden units."""
+        return self.classifier_comparison[self.classifier_chosen]["validation_accuracy"]
+
+
+def _without_film(y0):
+    return eqx.tree_at(lambda s: s.m_ff, y0, jnp.zeros_like(y0.m_ff))
+
+
+_residual_batch = eqx.filter_jit(jax.vmap(diagnose, in_axes=(None, 0, 0)))
+
+
+def train_detector(cfg: TrainConfig | None = None, seed: int = 0, *,
+                   progress: StageLog | None = None, n_test: int = 0) -> TrainedDetector:
+    """Train the detector of `mvem-fdi reproduce`.
+
+    Stages: the feed-forward table; the closed-loop data on the batched kernel (plus
+    `n_test` Table 4 sequences, as many fault-free runs and the unseen-magnitude sequences,
+    simulated in the same batch for the caller's evaluation); the independent model (chosen
+    on the validation seed, Table 5 on the test seed); the bands (shape from `n_shape`
+    fault-free runs, scale by the conformal bound on `n_calibration` others); the
+    classifier (chosen on validation runs among the paper's fixed-magnitude one and the
+    multi-magnitude ones).
+
+    **Arguments:**
+    - `cfg`: the `TrainConfig` (default: `TrainConfig()`).
+    - `seed`: a non-negative integer; every data role's seeds derive from it.
+    - `progress`: a `StageLog` to report the stages to (default: silent).
+    - `n_test`: evaluation sequences to simulate beside the training data (>= 0).
+
+    **Returns:** a `TrainedDetector`; `.detector` is the `fdi.Detector`.
+    """
+    cfg = TrainConfig() if cfg is None else cfg
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    if isinstance(n_test, bool) or not isinstance(n_test, int | np.integer) or n_test < 0:
+        raise ValueError(f"n_test must be a non-negative integer, got {n_test!r}")
+    st = progress or StageLog(TRAIN_STAGES, verbose=False)
+    P = mj.EngineParams()
+    base = 1000 * int(seed)
+
+    st.start(TRAIN_STAGES[0])
+    table = mj.calibrate_feedforward(P)
+    ctrl = mj.Controller(table, mj.paper_gains())
+    st.done()
+
+    st.start(TRAIN_STAGES[1])
+    long_plan, short_plan = scenario_plans(cfg, base, n_test)
+    trajs = simulate_plan(P, ctrl, long_plan, cfg.n_samples, cfg)
+    short = simulate_plan(P, ctrl, short_plan, cfg.short_samples, cfg)
+    role = {p[0]: i for i, p in enumerate(long_plan)}
+    srole = {p[0]: i for i, p in enumerate(short_plan)}
+    U, Y, Yc = inputs_of(trajs), trajs.y_meas, trajs.y_true
+    Us, Ys = inputs_of(short), short.y_meas
+    labels, slabels = np.asarray(trajs.label), np.asarray(short.label)
+    # start-up figures of the closed loop (staircase, steady and empty-film starts)
+    stair = mj.staircase()
+    y0 = mj.steady_state(P, stair[0], table(stair[0])).state
+    y0s = jax.tree.map(lambda a, b: jnp.stack([a, b]), y0, _without_film(y0))
+    cl = jax.vmap(lambda y: mj.simulate_closed_loop(P, ctrl, stair, y0=y))(y0s)
+    st.done(f"{len(long_plan)} x {cfg.n_samples} + {len(short_plan)} x {cfg.short_samples} "
+            "samples")
+
+    st.start(TRAIN_STAGES[2])
+    model, model_info = fit_model(cfg, U, Y, Yc, role, base)
+    st.done(f"{model_info['spec']} x{model_info['width_scale']:g}: test-seed MAE " + ", ".join(
+        f"{k} {v:.4f}" if v is not None else f"{k} diverged"
+        for k, v in model_info["mae_scaled"].items()))
+
+    st.start(TRAIN_STAGES[3])
+    det0 = Detector(model, Thresholds.symmetric(jnp.ones(4)), None, cfg.filter_mu,
+                    cfg.isolation_threshold, cfg.n_consecutive)
+    diag_all = _residual_batch(det0, U, Y)
+    diag_s = _residual_batch(det0, Us, Ys)
+    raw, filt = np.asarray(diag_all.raw), np.asarray(diag_all.filtered)
+    raw_s, filt_s = np.asarray(diag_s.raw), np.asarray(diag_s.filtered)
+    st.done()
+
+    st.start(TRAIN_STAGES[4])
+    thresholds, quantile_bands, calib = fit_bands(cfg, filt, filt_s, role, srole)
+    st.done(f"scale {calib.scale:.3f}, design FAR {calib.design_far:.2e}, bound "
+            f"{calib.bound:.2e} <= target {cfg.target_far:g} ({calib.n_runs} runs)")
+
+    st.start(TRAIN_STAGES[5])
+    classifiers, comparison, chosen = fit_classifiers(cfg, srole, raw_s, slabels, base)
+    clf = classifiers[chosen]
+    st.done(f"chosen: {chosen}, hidden {comparison[chosen]['hidden']} (validation accuracy "
+            + ", ".join(f"{n}: {max(c['validation_accuracy'].values()):.3f}"
+                        for n, c in comparison.items()) + ")")
+    detector = Detector(model, thresholds, clf, cfg.filter_mu, cfg.isolation_threshold,
+                        cfg.n_consecutive)
+    return TrainedDetector(
+        detector=detector, config=cfg, seed=int(seed), params=P, table=table, controller=ctrl,
+        model=model, model_info=model_info, thresholds=thresholds,
+        quantile_bands=quantile_bands, calibration=calib, classifier=clf,
+        classifiers=classifiers, classifier_comparison=comparison, classifier_chosen=chosen,
+        plan=long_plan, role=role, trajs=trajs, labels=labels, short_plan=short_plan,
+        srole=srole, labels_short=slabels, U=U, Y=Y, raw=raw, filtered=filt, raw_short=raw_s,
+        filtered_short=filt_s, closed_loop=cl)
