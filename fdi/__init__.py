@@ -33,6 +33,8 @@ from ._models._narx import predict_dependent as predict_dependent
 from ._models._narx import predict_independent as predict_independent
 from ._models._train_grad import simulation_loss as simulation_loss
 from ._models._train_grad import train_narx_grad as train_narx_grad
+from ._models._sidecar import SavedFileNotFoundError as SavedFileNotFoundError
+from ._models._sidecar import SavedFormatError as SavedFormatError
 from ._models._serialise import save_model as save_model
 from ._models._serialise import load_model as load_model
 
@@ -93,6 +95,8 @@ from ._scoring._summary import summarise_scenario as summarise_scenario
 from ._scoring._robustness import fault_free_far as fault_free_far
 from ._scoring._robustness import robustness_block as robustness_block
 from ._scoring._robustness import pooled_isolation as pooled_isolation
+from ._scoring._groups import score_group as score_group
+from ._scoring._groups import score_ramps as score_ramps
 from ._diagnosis._adapt import Adaptation as Adaptation
 from ._diagnosis._adapt import AdaptState as AdaptState
 from ._diagnosis._adapt import AdaptiveDiagnosis as AdaptiveDiagnosis
@@ -136,6 +140,8 @@ from ._scenarios import make_batch as make_batch
 from ._scenarios import run_scenarios as run_scenarios
 from ._scenarios import run_scenarios_batched as run_scenarios_batched
 from ._scenarios import single_fault as single_fault
+from ._scenarios import stack_faults as stack_faults
+from ._scenarios import TABLE4_WINDOW as TABLE4_WINDOW
 from ._scenarios import table4_faults as table4_faults
 
 # --- training a whole detector (the one `mvem-fdi reproduce`, `train` and sweeps use)

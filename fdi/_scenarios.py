@@ -119,19 +119,23 @@ def _draw_inputs(key, faults, prbs_amplitude, *, n_samples: int, schedule: dict 
 @eqx.filter_jit
 def run_scenarios_batched(params, controller, batch: ScenarioBatch, *, n_samples: int,
                           dt: float, noise: float, schedule: dict | None = None,
-                          integrator: mj.Integrator = mj.Integrator()) -> mj.Trajectory:
+                          integrator: mj.Integrator = mj.Integrator(),
+                          options: mj.ModelOptions = mj.ModelOptions()) -> mj.Trajectory:
     """`run_scenarios` on the structure-of-arrays kernel `mvem_jax.simulate_closed_loop_batch`
     (the same scenarios, equal to rounding, several times faster on a CPU).
 
     The kernel shares one noise level over the batch: `noise` (relative std) replaces
     `batch.noise`. The noise-free outputs of every scenario are in `y_true`.
+    `params` may carry a leading batch axis on its fields (one engine per scenario,
+    `mvem_jax.sample_fleet`); `options` selects the model's structure.
     `integrator` must be the fast path (the default)."""
     throttle, offset, k_noise = jax.vmap(
         lambda k, f, a: _draw_inputs(k, f, a, n_samples=n_samples, schedule=schedule))(
         batch.keys, batch.faults, batch.prbs_amplitude)
     return mj.simulate_closed_loop_batch(params, controller, throttle, fuel_offset_kg_s=offset,
                                          dt=dt, faults=batch.faults, noise=noise, key=k_noise,
-                                         integrator=integrator, record="outputs")
+                                         integrator=integrator, options=options,
+                                         record="outputs")
 
 
 def inputs_of(traj: mj.Trajectory) -> jax.Array:

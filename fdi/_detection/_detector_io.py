@@ -39,6 +39,12 @@ import mvem_jax as mj
 
 from .._models._classifier import FaultClassifier
 from .._models._serialise import _describe, _like, _rbf_like, _rbf_structure, _scaler_like
+from .._models._sidecar import (
+    SavedFileNotFoundError,
+    SavedFormatError,
+    check_leaves,
+    read_sidecar,
+)
 from ._detector import Detector
 from ._thresholds import Thresholds
 
@@ -48,12 +54,12 @@ LEAVES_FILE = "detector.eqx"
 SIDECAR_FILE = "detector.json"
 
 
-class DetectorNotFoundError(FileNotFoundError):
+class DetectorNotFoundError(SavedFileNotFoundError):
     """No saved detector at the given folder (the folder or one of its two files is
     missing)."""
 
 
-class DetectorFormatError(ValueError):
+class DetectorFormatError(SavedFormatError):
     """A saved detector that this library cannot read: another format, an incompatible
     format version, a leaf file that does not match its side-car, or float64 leaves in a
     process without x64."""
@@ -152,25 +158,13 @@ def read_detector_meta(directory: str | os.PathLike) -> dict:
     """The side-car of a saved detector (checked for format and version), without loading
     the leaves. Raises like `load_detector`."""
     directory = Path(directory)
-    side = directory / SIDECAR_FILE
     if not directory.is_dir():
         raise DetectorNotFoundError(f"no saved detector at {str(directory)!r}: the folder does "
                                     "not exist.")
-    for p, what in ((directory / LEAVES_FILE, "leaf file"), (side, "JSON side-car")):
-        if not p.is_file():
-            raise DetectorNotFoundError(
-                f"no saved detector at {str(directory)!r}: {what} {str(p)!r} is missing.")
-    try:
-        info = json.loads(side.read_text())
-    except json.JSONDecodeError as e:
-        raise DetectorFormatError(f"side-car {str(side)!r} is not valid JSON: {e}") from None
-    if not isinstance(info, dict) or info.get("format") != FORMAT_NAME:
-        raise DetectorFormatError(f"{str(side)!r} is not a {FORMAT_NAME} side-car.")
-    version = info.get("format_version")
-    if version != FORMAT_VERSION:
-        raise DetectorFormatError(
-            f"{str(directory)!r} holds detector format version {version!r}; this library "
-            f"reads version {FORMAT_VERSION} only. Re-save the detector with a matching mvem-fdi.")
+    info = read_sidecar(directory / LEAVES_FILE, directory / SIDECAR_FILE,
+                        format_name=FORMAT_NAME, format_version=FORMAT_VERSION,
+                        what="detector", where=str(directory),
+                        not_found=DetectorNotFoundError, bad_format=DetectorFormatError)
     return info
 
 
@@ -186,11 +180,7 @@ def load_detector(directory: str | os.PathLike) -> tuple[Detector, dict]:
     """
     directory = Path(directory)
     info = read_detector_meta(directory)
-    data = (directory / LEAVES_FILE).read_bytes()
-    if hashlib.sha256(data).hexdigest() != info.get("leaves_sha256"):
-        raise DetectorFormatError(
-            f"leaf file {str(directory / LEAVES_FILE)!r} does not match its side-car (SHA-256 "
-            "differs): the pair was mixed up or one was modified.")
+    data = check_leaves(directory / LEAVES_FILE, info, bad_format=DetectorFormatError)
     specs = info["leaves"]
     if (any(s["dtype"] == "float64" for s in specs)
             and jnp.result_type(float) != jnp.float64):

@@ -23,19 +23,16 @@ is outside its band (a pending alarm, before the N-consecutive rule fires), or w
 is being reported. During the first `learn` samples (commissioning: the engine is assumed
 healthy) the update always runs and no alarm is raised.
 
-**Why this choice (measured, `mvem-fdi robustness`).** A fleet member's mismatch is not a
+**Why this choice.** A fleet member's mismatch is not a
 constant: a larger manifold or another volumetric efficiency shifts each output by an
 amount that depends on the operating point, which the RAS throttle keeps moving. An offset
 alone cannot follow that; the output-layer regressor is the basis the trained model
 already uses to describe the operating point, so a correction linear in it can. The
-forgetting factor trades tracking against a slowly growing fault. Measured on development
-fleets (10 % dispersion, 4 engines, 3 per ramp kind; keys the command does not use): the
-fault-free FAR of the nominal detector was 0.37; adapted, 6.3e-3 with an offset (any λ
-in 0.99-0.999) against 8e-4 (λ = 0.99) and 0 (λ = 0.998, 0.999) with the output layer.
-On 60-s ramp faults, λ = 0.99 (memory ~100 samples = 10 s) followed the ramp closely
-enough to miss 2 of 3 injector and 1 of 3 AFR-sensor ramps; λ = 0.999 (memory ~100 s,
-longer than the ramp) detected all.
-Hence the defaults: output layer, λ = 0.999 (`docs/howto/robustness.md`).
+forgetting factor trades tracking against a slowly growing fault: with a memory shorter
+than a ramp's rise (λ = 0.99, ~100 samples) the correction follows the ramp and hides it;
+with a longer one (λ = 0.999, ~1000 samples) it does not. Hence the defaults: output
+layer, λ = 0.999; `docs/howto/robustness.md` has the development-fleet figures that chose
+them and the command that makes them.
 
 `diagnose_adaptive` acts on one scenario and is `jit`/`vmap`-able; batches are `vmap`.
 """

@@ -9,8 +9,7 @@
 - the faults as the per-sample magnitudes in force, `active` (N, 6), so one compiled
   program serves every fault, window and magnitude (`fault_activity` makes them);
 - a cheaper compile: forward mode through one `diffeqsolve` per sample compiles about
-  twice as long (12 s against 5 s of CPU for a 6-column `jacfwd`, measured here), and
-  compile time dominates the tests and the quick experiment.
+  twice as long, and compile time dominates the tests and the quick experiment.
 
 So this module repeats `_closed_loop`'s sampled-data loop line for line (same sensors,
 same PID, same fault semantics, same noise folding) and steps the same fixed-step solver

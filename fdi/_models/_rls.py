@@ -11,12 +11,12 @@ Two covariance updates, picked by the state type:
 - [`RLSState`][] (w, P): the exactly symmetric form g = Pφ, P ← (P − g gᵀ/(μ + φᵀg))/μ.
   Matches batch least squares to ~1e-9 in float64. In float32 with P(0) = 1e8·I it is
   unreliable: the first update subtracts two numbers of order 1e8 to leave one of order 1,
-  so P loses definiteness (performance note 6 measured garbage fits at 15, 50 and 250
-  units; the tests show it too), and with μ < 1 and many units it fails at any P(0).
+  so P loses definiteness (garbage fits; `tests/test_rls.py` shows it), and with μ < 1
+  and many units it fails at any P(0).
 - [`SqrtRLSState`][] (w, S) with P = S Sᵀ: Potter's square-root update, same cost class
   (O(n²) per sample). S spans only the square root of P's dynamic range (1e4 instead of
   1e8), and P = S Sᵀ is positive semi-definite by construction, so float32 stays close to
-  float64 (measured in the tests). This is the default for every dtype but float64, and
+  float64 (`tests/test_rls.py`). This is the default for every dtype but float64, and
   [`rls_init`][] refuses the symmetric form outside float64 rather than let it diverge
   silently.
 """
@@ -107,8 +107,8 @@ def rls_init(
     elif not sqrt and dtype != jnp.float64:
         raise ValueError(
             f"`sqrt=False` (the symmetric covariance update) needs float64; with dtype "
-            f"{dtype} it loses positive definiteness and fits garbage (measured: P(0) = "
-            f"1e8·I at 15-250 units, and 250 units with mu = 0.98 at any P(0)). Use "
+            f"{dtype} it loses positive definiteness and fits garbage (with P(0) = 1e8·I, "
+            f"and with many units and mu < 1 at any P(0)). Use "
             f"`sqrt=True` (the default outside float64) or enable float64 with "
             f'jax.config.update("jax_enable_x64", True).'
         )
@@ -159,8 +159,8 @@ def rls_update(
         Sf = S @ f
         gamma = 1.0 / (alpha + jnp.sqrt(mu * alpha))
         w = state.w + jnp.outer(Sf / alpha, e)
-        # scalar factors first, then one multiply per entry: dividing the (n, n) matrix
-        # by a traced scalar per step was 2-3x slower on CPU
+        # scalar factors first, then one multiply per entry: cheaper on a CPU than
+        # dividing the (n, n) matrix by a traced scalar every step
         S = S * (1.0 / jnp.sqrt(mu)) - jnp.outer(Sf * (gamma / jnp.sqrt(mu)), f)
         return SqrtRLSState(w, S, state.mu)
     P = state.P
@@ -169,7 +169,7 @@ def rls_update(
     w = state.w + jnp.outer(g / denom, e)
     inv_mu = 1.0 / mu
     # = (P − g gᵀ/denom)/μ; g gᵀ times a scalar keeps P bitwise symmetric, and
-    # multiplying rather than dividing the matrix was 2-3x faster on CPU
+    # multiplying rather than dividing the matrix is cheaper on a CPU
     P = P * inv_mu - jnp.outer(g, g) * (inv_mu / denom)
     return RLSState(w, P, state.mu)
 

@@ -19,7 +19,6 @@ import hashlib
 import io
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -28,10 +27,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import mvem_jax as mj
+
 from ._narx import NARXModel
 from ._rbf import RBFNetwork
 from ._regressors import RegressorSpec
 from ._scaling import MinMaxScaler
+from ._sidecar import SavedFormatError, check_leaves, read_sidecar
 
 FORMAT_NAME = "mvem-fdi-model"
 FORMAT_VERSION = 1
@@ -39,23 +41,6 @@ FORMAT_VERSION = 1
 
 def _sidecar(path: Path) -> Path:
     return path.with_name(path.name + ".json")
-
-
-def _atomic_write(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600: give the user's usual mode
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
 
 
 def _rbf_structure(net: RBFNetwork) -> dict:
@@ -161,7 +146,7 @@ def save_model(path: str | os.PathLike, model, hyper: dict[str, Any] | None = No
     if not path.parent.is_dir():
         raise FileNotFoundError(f"folder {str(path.parent)!r} for `path` does not exist.")
 
-    _atomic_write(path, lambda f: eqx.tree_serialise_leaves(f, model))
+    mj.atomic_write(path, lambda tmp: eqx.tree_serialise_leaves(tmp, model))
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
     meta = {
         "format": FORMAT_NAME,
@@ -175,7 +160,7 @@ def save_model(path: str | os.PathLike, model, hyper: dict[str, Any] | None = No
         "leaves_sha256": digest,
     }
     text = json.dumps(meta, indent=2, allow_nan=False).encode()
-    _atomic_write(_sidecar(path), lambda f: f.write(text))
+    mj.atomic_write(_sidecar(path), lambda tmp: Path(tmp).write_bytes(text))
     return path
 
 
@@ -186,39 +171,19 @@ def load_model(path: str | os.PathLike):
 
     - `path`: the leaf file given to [`save_model`][].
 
-    **Returns:** `(model, hyper)`. Raises FileNotFoundError naming the missing file, and
-    ValueError for another format, an incompatible format version, a leaf file that does
-    not match its side-car, or a float64 model in a process without x64 enabled (it
-    would be silently rounded to float32).
+    **Returns:** `(model, hyper)`. Raises `SavedFileNotFoundError` (a FileNotFoundError)
+    naming the missing file, and `SavedFormatError` (a ValueError) for another format, an
+    incompatible format version, a leaf file that does not match its side-car, or a
+    float64 model in a process without x64 enabled (it would be silently rounded to
+    float32).
     """
     path = Path(path)
-    side = _sidecar(path)
-    for p, what in ((path, "leaf file"), (side, "JSON side-car")):
-        if not p.is_file():
-            raise FileNotFoundError(
-                f"no saved model at {str(path)!r}: {what} {str(p)!r} is missing."
-            )
-    try:
-        meta = json.loads(side.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"side-car {str(side)!r} is not valid JSON: {e}") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
-        raise ValueError(f"{str(side)!r} is not a {FORMAT_NAME} side-car.")
-    version = meta.get("format_version")
-    if version != FORMAT_VERSION:
-        raise ValueError(
-            f"{str(path)!r} has format version {version!r}; this library reads version "
-            f"{FORMAT_VERSION} only. Re-save the model with a matching mvem-fdi."
-        )
-    data = path.read_bytes()
-    if hashlib.sha256(data).hexdigest() != meta.get("leaves_sha256"):
-        raise ValueError(
-            f"leaf file {str(path)!r} does not match its side-car (SHA-256 differs): the "
-            "pair was mixed up or one was modified."
-        )
+    meta = read_sidecar(path, _sidecar(path), format_name=FORMAT_NAME,
+                        format_version=FORMAT_VERSION, what="model", where=str(path))
+    data = check_leaves(path, meta)
     dtype = jnp.dtype(meta["dtype"])
     if dtype == jnp.float64 and jnp.result_type(float) != jnp.float64:
-        raise ValueError(
+        raise SavedFormatError(
             f"{str(path)!r} holds a float64 model; enable float64 before loading "
             '(jax.config.update("jax_enable_x64", True)) or it would lose precision.'
         )

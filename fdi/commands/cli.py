@@ -59,8 +59,6 @@ def _fault_json(spec: dict) -> dict:
 
 
 def _check_out(out: Path, arg: str = "--out", suffixes=(".csv", ".npz")) -> None:
-
-
     if out.suffix not in suffixes:
         raise ValueError(f"{arg} {str(out)!r}: the suffix must be {' or '.join(suffixes)}")
     directory = out.parent if str(out.parent) else Path(".")
@@ -71,7 +69,6 @@ def _check_out(out: Path, arg: str = "--out", suffixes=(".csv", ".npz")) -> None
 
 def cmd_calibrate(args) -> int:
     _x64()
-
 
     table = mj.calibrate_feedforward(mj.EngineParams())
     rows = []
@@ -91,10 +88,6 @@ def cmd_calibrate(args) -> int:
 
 def cmd_simulate(args) -> int:
     _x64()
-
-
-
-
 
     out = Path(args.out)
     _check_out(out)
@@ -226,8 +219,6 @@ class Parser(argparse.ArgumentParser):
 
 
 def _version() -> str:
-
-
     try:
         return version("mvem-fdi")
     except PackageNotFoundError:

@@ -74,12 +74,7 @@ def _sweep(P, ctrl, cfg, base_seed: int, per_cell: int, n_free: int, quick: bool
 
 def main(*, quick: bool = False, seed: int = 0, out_dir="results/detector_design",
          verbose: bool = True) -> dict:
-
-
     jax.config.update("jax_enable_x64", True)
-
-
-
 
     log = print if verbose else (lambda *a, **k: None)
     out = Path(out_dir)
@@ -182,8 +177,6 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/detector_design
 
 
 def _describe(d) -> dict:
-
-
     if isinstance(d, fdi.BandDesign):
         return {"kind": "bands", "mu": float(d.mu), "n_consecutive": d.n_consecutive,
                 "lower": np.asarray(d.thresholds.lower).tolist(),
@@ -213,8 +206,6 @@ def _fmt(v, f="{:.3f}"):
 
 
 def _markdown(m) -> str:
-
-
     p = m["protocol"]
     lines = [
         "## Optimised detectors (held-out sweep)",
@@ -261,8 +252,6 @@ def _figure(path: Path, results: dict, curve: list) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-
 
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.2))
     names = list(results)

@@ -31,6 +31,8 @@ from tqdm.auto import tqdm
 import fdi
 import mvem_jax as mj
 
+from ._argtypes import SEED
+
 DISPERSION_LEVELS = (0.0, 0.01, 0.02, 0.05, 0.10)
 # Relative std of each dispersed parameter at a level = the level. Engine-to-engine
 # differences of a production engine: manifold volume V_i, throttle flow coefficient m_at1
@@ -67,8 +69,12 @@ class Config:
 
 
 def _simulate(P_batch, ctrl, keys, faults, cfg: Config, options):
-    """The closed-loop batch kernel over engines, keys and fault sets (one scenario each)."""
-    tr = _simulate_jit(P_batch, ctrl, keys, faults, cfg.n_samples, cfg.dt, cfg.noise, options)
+    """The closed-loop batch kernel over engines, keys and fault sets (one scenario each):
+    RAS throttle, no PRBS on the fuel."""
+    b = keys.shape[0]
+    batch = fdi.ScenarioBatch(keys, faults, np.zeros(b), np.full(b, cfg.noise))
+    tr = fdi.run_scenarios_batched(P_batch, ctrl, batch, n_samples=cfg.n_samples, dt=cfg.dt,
+                                   noise=cfg.noise, options=options)
     ok = np.asarray(tr.ok)
     if not ok.all():
         raise RuntimeError(f"closed-loop simulation failed for {int((~ok).sum())} of "
@@ -76,59 +82,19 @@ def _simulate(P_batch, ctrl, keys, faults, cfg: Config, options):
     return tr
 
 
-def _simulate_batch(P_batch, ctrl, keys, faults, n, dt, noise, options):
-
-
-
-
-    def inputs(key):  # as fdi.run_scenario draws them: the key splits (schedule, noise)
-        k_sched, k_noise = jax.random.split(key)
-        s = mj.make_schedule("prbs", k_sched, n, amplitude_kg_s=0.0)
-        return s.throttle_deg, s.fuel_offset_kg_s, k_noise
-
-    throttle, offset, k_noise = jax.vmap(inputs)(keys)
-    # one engine per scenario: EngineParams fields with a leading (B,) axis
-    return mj.simulate_closed_loop_batch(P_batch, ctrl, throttle, fuel_offset_kg_s=offset,
-                                         dt=dt, faults=faults, noise=noise, key=k_noise,
-                                         options=options, record="outputs")
-
-
-def _simulate_jit(*args):
-    # one compiled program per (shapes, n, dt, noise, options) for the whole process
-
-
-    global _SIM_JIT
-    if _SIM_JIT is None:
-        _SIM_JIT = eqx.filter_jit(_simulate_batch)
-    return _SIM_JIT(*args)
-
-
-_SIM_JIT = None
-
-
 def _table4(cfg: Config, dtype=None):
-
-
-
     shift = cfg.learn
     return mj.make_faults({name: (mj.PAPER_MAGNITUDES[name], (k + shift - 0.5) * cfg.dt,
-                                  (k + shift + fdi._scenarios.TABLE4_WINDOW - 0.5) * cfg.dt)
+                                  (k + shift + fdi.TABLE4_WINDOW - 0.5) * cfg.dt)
                            for name, k in fdi.TABLE4_ONSETS}, dtype=dtype)
 
 
 def _ramp(name: str, cfg: Config):
-
-
     return mj.make_faults({name: (mj.PAPER_MAGNITUDES[name], (cfg.ramp_onset - 0.5) * cfg.dt,
                                   np.inf, cfg.ramp_s)})
 
 
 def _detectors(det, cfg: Config):
-
-
-
-
-
     ad = fdi.Adaptation(cfg.forgetting, cfg.hold_off, cfg.learn, cfg.p0, cfg.features)
     nominal = eqx.filter_jit(jax.vmap(lambda u, y: (lambda d: (d.alarm, d.decision))(
         fdi.diagnose(det, u, y))))
@@ -137,81 +103,35 @@ def _detectors(det, cfg: Config):
     return {"nominal": nominal, "adapted": adapted}
 
 
-def _score(alarm, decision, labels, n_seq: int, cfg: Config) -> dict:
-    """Metrics of one detector on a group: the first `n_seq` runs are Table 4 sequences,
-    the rest fault-free runs."""
-    W = cfg.learn
-    seqs = [fdi.summarise_scenario(alarm[j], labels[j], dt=cfg.dt, warmup=W, grace=cfg.grace,
-                                   decision=decision[j]) for j in range(n_seq)]
-    pf = [v for s in seqs for v in s["detection"]["per_fault"].values()]
-    delays = [v["delay_s"] for v in pf if v["detected"] and v["delay_s"] is not None]
-    fia = [s["isolation"]["fia"] for s in seqs if s["isolation"]["fia"] is not None]
-    per_fault = {n: float(np.mean([s["detection"]["per_fault"][n]["detected"] for s in seqs]))
-                 for n in seqs[0]["detection"]["per_fault"]}
-    ff = fdi.fault_free_far(alarm[n_seq:], warmup=W)
-    return {"far_fault_free": ff["far"], "far_fault_free_worst_run": ff["worst"],
-            "detection_probability": float(np.mean([v["detected"] for v in pf])),
-            "fia": float(np.mean(fia)) if fia else None,
-            "mean_delay_s": float(np.mean(delays)) if delays else None,
-            "far_sequences": float(np.mean([s["detection"]["false_alarm_rate"] for s in seqs])),
-            "detected_per_fault": per_fault}
-
-
 def _group(det_fns, P_batch, ctrl, key, cfg: Config, options) -> dict:
     """One group of engines: a Table 4 sequence and a fault-free run per engine."""
     n = cfg.n_engines
-    faults = fdi._scenarios.stack_faults([_table4(cfg)] * n + [mj.no_faults()] * n)
+    faults = fdi.stack_faults([_table4(cfg)] * n + [mj.no_faults()] * n)
     P2 = jax.tree.map(lambda x: np.concatenate([x, x]), P_batch)
     tr = _simulate(P2, ctrl, jax.random.split(key, 2 * n), faults, cfg, options)
     U, Y, labels = fdi.inputs_of(tr), tr.y_meas, np.asarray(tr.label)
     out = {}
     for name, fn in det_fns.items():
         a, d = fn(U, Y)
-        out[name] = _score(np.asarray(a), np.asarray(d), labels, n, cfg)
+        out[name] = fdi.score_group(a, d, labels, n, dt=cfg.dt, warmup=cfg.learn,
+                                    grace=cfg.grace)
     return out
 
 
 def _ramp_group(det_fns, P_batch, ctrl, key, cfg: Config) -> dict:
-
-
-
-
-
     m = cfg.n_ramp_engines
     names = list(mj.FAULT_NAMES)
-    faults = fdi._scenarios.stack_faults([_ramp(nm, cfg) for nm in names for _ in range(m)])
+    faults = fdi.stack_faults([_ramp(nm, cfg) for nm in names for _ in range(m)])
     P = jax.tree.map(lambda x: np.concatenate([np.asarray(x)[:m]] * len(names)), P_batch)
     tr = _simulate(P, ctrl, jax.random.split(key, m * len(names)), faults, cfg,
                    _options({}))
     U, Y = fdi.inputs_of(tr), tr.y_meas
-    on = cfg.ramp_onset
-    out = {}
-    for dname, fn in det_fns.items():
-        a = np.asarray(fn(U, Y)[0])
-        per = {}
-        for i, nm in enumerate(names):
-            aa = a[i * m:(i + 1) * m, on:]
-            hit = aa.any(axis=1)
-            first = np.where(hit, aa.argmax(axis=1), -1)
-            pre = a[i * m:(i + 1) * m, cfg.learn:on].mean()
-            per[nm] = {"detected": float(hit.mean()),
-                       "mean_delay_s": (float(first[hit].mean() * cfg.dt) if hit.any()
-                                        else None),
-                       "magnitude_at_detection": (float(np.mean(np.minimum(
-                           first[hit] * cfg.dt / cfg.ramp_s, 1.0)) * mj.PAPER_MAGNITUDES[nm])
-                           if hit.any() else None),
-                       "far_before_onset": float(pre)}
-        det_all = [v["detected"] for v in per.values()]
-        delays = [v["mean_delay_s"] for v in per.values() if v["mean_delay_s"] is not None]
-        out[dname] = {"detection_probability": float(np.mean(det_all)),
-                      "mean_delay_s": float(np.mean(delays)) if delays else None,
-                      "per_fault": per}
-    return out
+    return {dname: fdi.score_ramps(fn(U, Y)[0], names, onset=cfg.ramp_onset, warmup=cfg.learn,
+                                   dt=cfg.dt, ramp_s=cfg.ramp_s, magnitudes=mj.PAPER_MAGNITUDES)
+            for dname, fn in det_fns.items()}
 
 
 def _options(kw):
-
-
     return mj.ModelOptions(**kw)
 
 
@@ -220,8 +140,6 @@ def _figure(out: Path, result: dict) -> str:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-
 
     levels = result["levels"]
     x = [100 * lv["dispersion"] for lv in levels]
@@ -244,8 +162,7 @@ def _figure(out: Path, result: dict) -> str:
     fig.suptitle("Detector trained on the nominal engine, on fleets of engines "
                  "(FAR floored at 1e-5 on the log axis)")
     fig.tight_layout()
-    mj.atomic_write(out / "robustness.png", lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
-    plt.close(fig)
+    mj.save_figure(fig, out / "robustness.png")
     return "robustness.png"
 
 
@@ -269,10 +186,6 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/robustness",
 
     **Returns:** the result dict (also written to `robustness.json`)."""
     jax.config.update("jax_enable_x64", True)
-
-
-
-
 
     out = mj.output_dir(out_dir)
     cfg = config or (Config.quick() if quick else Config())
@@ -347,7 +260,7 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/robustness",
                        "and mean_delay_s on the Table 4 sequences (fdi.summarise_scenario)",
             "detector": det_info,
             "data_roles": {
-                "detector (model, bands, classifier)": "reproduce.train's seeds "
+                "detector (model, bands, classifier)": "fdi.train_detector's seeds "
                                                        "(see detector.data_roles)",
                 "adaptation settings (forgetting, features, hold-off)":
                     "chosen on development fleets of other keys (docs/howto/robustness.md)",
@@ -383,8 +296,6 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/robustness",
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register `mvem-fdi robustness` on an argparse subparsers object."""
-    from ._argtypes import SEED
-
     p = subparsers.add_parser(
         "robustness", help="the nominal detector on fleets and mismatched plants, nominal "
                            "and online-adapted",
