@@ -1,6 +1,6 @@
 """A small sweep: air-leak magnitudes x seeds through the closed loop, diagnosed by a
 detector fitted on one fault-free run, scored per scenario in one compiled kernel
-(`fdi._sweep`, what `mvem-fdi sweep` runs), summarised as detection rate per magnitude.
+(`fdi.sweep`, what `mvem-fdi sweep` runs), summarised as detection rate per magnitude.
 
 Run: `python examples/small_sweep.py` (MVEM_FDI_EXAMPLE_SIZE=small: fewer, shorter).
 """
@@ -15,7 +15,7 @@ import numpy as np  # noqa: E402
 
 import fdi  # noqa: E402
 import mvem_jax as mj  # noqa: E402
-from fdi import _sweep  # noqa: E402
+from fdi import sweep  # noqa: E402
 
 small = os.environ.get("MVEM_FDI_EXAMPLE_SIZE") == "small"
 n, seeds = (300, 2) if small else (1000, 8)
@@ -34,10 +34,10 @@ filt = jax.vmap(lambda u, y: fdi.diagnose(det0, u, y).filtered)(U[1:], Y[1:])
 bands = fdi.thresholds_from_fault_free(filt[:, 50:].reshape(-1, 4), margin=0.2)
 det = fdi.Detector(model, bands, None, 0.9, n_consecutive=3)
 
-spec = _sweep.SweepSpec(n_samples=n, dt=0.1)
-grid = _sweep.make_grid([_sweep.FaultAxis("air_leak", (0.0, 0.05, 0.2), (15.0,), 5.0)],
-                        [_sweep.ScheduleAxis()], seeds, spec)
-run = _sweep.run_sweep(det, P, ctrl, grid, spec, chunk=8, progress=False)
+spec = sweep.SweepSpec(n_samples=n, dt=0.1)
+grid = sweep.make_grid([sweep.FaultAxis("air_leak", (0.0, 0.05, 0.2), (15.0,), 5.0)],
+                       [sweep.ScheduleAxis()], seeds, spec)
+run = sweep.run_sweep(det, P, ctrl, grid, spec, chunk=8, progress=False)  # in-memory sink
 mag = np.asarray(grid.magnitude)[run.index]
 for m in np.unique(mag):
     hit = run.results["detected"][mag == m]

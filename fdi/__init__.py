@@ -144,3 +144,6 @@ from ._scenarios import table4_faults as table4_faults
 # one distribution (mvem-fdi) ships both packages: one version, read once by mvem_jax
 from mvem_jax import __version__ as __version__  # noqa: E402
 
+from ._detector_io import read_detector_meta as read_detector_meta  # noqa: E402
+from ._adapt import FEATURES as ADAPTATION_FEATURES  # noqa: E402, F401
+from . import sweep as sweep  # noqa: E402  (public subpackage, built on the names above)

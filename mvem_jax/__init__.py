@@ -33,6 +33,8 @@ from ._fleet import sample_fleet as sample_fleet
 from ._state import EngineState as EngineState
 from ._state import Inputs as Inputs
 from ._state import ModelOptions as ModelOptions
+from ._state import PRESSURE_FORMS as PRESSURE_FORMS
+from ._state import DELAY_MODES as DELAY_MODES
 from . import _submodels as submodels  # noqa: F401  (one function per physical term)
 from ._vector_field import Flows as Flows
 from ._vector_field import flows as flows

@@ -9,10 +9,9 @@ user's own can shadow them. Read in pipeline order:
 - `reproduce` (+ `_report`): the paper end to end (`mvem-fdi reproduce`).
 - `design`: detector design on held-out data (`mvem-fdi design`).
 - `fit`: parameter fitting (`mvem-fdi fit`).
-- `sweep`: batch fault-scenario sweeps (`mvem-fdi sweep`): `_sweep_config` (the TOML
-  schema and its checks), `_sweep_run` (the runner), `_sweep_store` (the resumable chunk
-  store), `_sweep_dist` (several processes), `_sweep_out` (CSV and summary),
-  `_sweep_figures`.
+- `sweep/`: batch fault-scenario sweeps (`mvem-fdi sweep`) on `fdi.sweep`: `_schema` and
+  `_config` (the TOML, its checks and `resolve`), `_run` (the detector and the run),
+  `_dist` (several processes), `_out` and `_figures` (CSV, summary.json, figures).
 - `robustness`: the nominal detector against the one adapted online on each engine, over
   fleets of increasing dispersion and plant mismatch (`mvem-fdi robustness`).
 - `bench` (+ `_bench_report`, `_bench_gpu`, `_numpy_mvem`): the benchmark suite

@@ -1,5 +1,6 @@
 """Checked number types for `argparse`: a bad value fails while the arguments are parsed,
-before any work starts, with argparse's usual "argument --NAME: ..." message (exit 2).
+before any work starts, with argparse's usual "argument --NAME: ..." message (exit 2);
+and `output_dir`, the check of an `--out` folder.
 
     p.add_argument("--noise", type=real(0.0, 1.0), default=0.0)
     p.add_argument("--samples", type=integer(2))
@@ -9,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
 
 
 def _range_text(lo, hi, lo_open: bool, hi_open: bool) -> str:
@@ -59,3 +61,23 @@ def integer(lo: int | None = None, hi: int | None = None):
 
 SEED = integer(0, 2**32 - 1)
 """A PRNG seed: an integer in [0, 2**32 - 1]."""
+
+
+def output_dir(out_dir) -> Path:
+    """The `--out` folder, created if needed and checked to be a writable directory (a
+    `ValueError` naming `--out` otherwise)."""
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"--out {str(out)!r}: cannot create the output directory ({e})") from None
+    if not out.is_dir():
+        raise ValueError(f"--out {str(out)!r} is not a directory")
+    probe = out / ".write-test"
+    try:
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise ValueError(f"--out {str(out)!r}: the output directory is not writable "
+                         f"({e})") from None
+    return out

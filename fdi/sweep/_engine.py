@@ -1,24 +1,25 @@
 """The plant of a sweep's scenarios: a fleet of engines and the plant's model options.
 
-A sweep's `[engine]` table (`fdi.commands.sweep`) makes the *plant* of every scenario a
-member of a fleet: its `EngineParams` are the nominal ones with the named parameters
-dispersed (`mvem_jax.sample_fleet`, a relative std per parameter), and it may run other
-model options than the detector's model (`pressure_form`, `delay_mode`). The detector
-and the ECU keep the nominal engine (they were trained and calibrated on it).
+An `EngineSpec` makes the *plant* of every scenario a member of a fleet: its
+`EngineParams` are the nominal ones with the named parameters dispersed
+(`mvem_jax.sample_fleet`, a relative std per parameter), and it may run other model
+options than the detector's model (`pressure_form`, `delay_mode`) and real sensors (lags,
+quantisation). The detector and the ECU keep the nominal engine (they were trained and
+calibrated on it).
 
 **The draw.** Scenario i (its index in the grid, `make_grid`'s order) gets the engine
 `sample_fleet(fold_in(fold_in(key(seed), ENGINE_STREAM), i), 1, dispersion)`: one
 engine drawn from a key of its own, so the engine of a scenario depends only on the
-config's `seed`, the scenario's index and the dispersion, never on the chunk size, the
-number of processes or the order in which chunks run. The draws are made once, on the
-host, when the grid is built (`draw_engines`), and travel with the grid
-(`ScenarioGrid.engine`: only the dispersed fields, a leading scenario axis), so chunks,
-padding, `--resume` and every process of a multi-process run see the same engine.
+seed, the scenario's index and the dispersion, never on the chunk size, the number of
+processes or the order in which chunks run. The draws are made once, on the host, when
+the grid is built (`draw_engines`), and travel with the grid (`ScenarioGrid.engine`: only
+the dispersed fields, a leading scenario axis), so chunks, padding, a resumed run and
+every process of a multi-process run see the same engine.
 
 **The kernel.** `plant_params` puts a chunk's per-scenario fields into the shared
 `EngineParams` (`simulate_closed_loop_batch` takes such a mix; under the `vmap`
-rollout each scenario gets its own engine). Without an `[engine]` table the grid carries
-`engine=None` and the kernel is today's, unchanged.
+rollout each scenario gets its own engine). Without an `EngineSpec` the grid carries
+`engine=None` and every plant is the nominal engine.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ DISTRIBUTIONS = ("normal", "uniform")
 
 @dataclasses.dataclass(frozen=True)
 class EngineSpec:
-    """A sweep's `[engine]` table, checked (`fdi.commands._sweep_config`).
+    """The plants of a sweep: the dispersion of the fleet and the plant's model options.
 
     **Fields:**
     - `dispersion`: `((name, relative std), ...)`, names from `mvem_jax.PARAM_NAMES`,
@@ -58,9 +59,14 @@ class EngineSpec:
     sensor_lag_s: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     sensor_resolution: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
+    def __post_init__(self):
+        if self.distribution not in DISTRIBUTIONS:
+            raise ValueError(f"distribution must be one of {DISTRIBUTIONS}, got "
+                             f"{self.distribution!r}")
+
     @property
     def names(self) -> tuple[str, ...]:
-        """The dispersed parameters (each has `param_<name>` columns in scenarios.csv)."""
+        """The dispersed parameters (`param_columns` names their columns)."""
         return tuple(n for n, _ in self.dispersion)
 
     @property
@@ -72,13 +78,21 @@ class EngineSpec:
         """`(lag_s, resolution)`, `SweepSpec.sensors` (static: `sensor_options`)."""
         return (tuple(self.sensor_lag_s), tuple(self.sensor_resolution))
 
+    def as_dict(self) -> dict:
+        """The spec as plain JSON data: `dispersion` as `{name: std}`, the sensors as
+        `{output name: value}` in `mvem_jax.OUTPUT_NAMES` order."""
+        return {"dispersion": dict(self.dispersion), "distribution": self.distribution,
+                "pressure_form": self.pressure_form, "delay_mode": self.delay_mode,
+                "sensor_lag_s": dict(zip(mj.OUTPUT_NAMES, self.sensor_lag_s)),
+                "sensor_resolution": dict(zip(mj.OUTPUT_NAMES, self.sensor_resolution))}
+
 
 NO_SENSORS = ((0.0,) * 4, (0.0,) * 4)
 
 
 def sensor_options(sensors) -> mj.SensorOptions | None:
-    """`SweepSpec.sensors` as the simulators' argument: `None` (the ideal sensors, the
-    kernel of before) when every lag and resolution is 0."""
+    """`SweepSpec.sensors` as the simulators' argument: `None` (ideal sensors) when every
+    lag and resolution is 0."""
     lag, res = sensors
     if not any(lag) and not any(res):
         return None
@@ -144,8 +158,9 @@ def plant_params(params: mj.EngineParams, engine: dict | None) -> mj.EngineParam
 
 
 def param_columns(engine: dict | None) -> list[tuple[str, str, int | None]]:
-    """The `scenarios.csv` columns of the dispersed parameters: `(column, name,
-    component)`; a scalar is `param_<name>`, a coefficient vector `param_<name>_<i>`."""
+    """Table columns of the dispersed parameters of `engine` (`ScenarioGrid.engine`):
+    `(column, name, component)`; a scalar is `param_<name>`, a coefficient vector
+    `param_<name>_<i>` per component."""
     cols = []
     for name in sorted(engine or {}):
         shape = np.shape(engine[name])[1:]

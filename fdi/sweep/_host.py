@@ -1,18 +1,17 @@
-"""Host-side helpers of the sweeps (no kernel): the ROC's band scales, how chunks are cut
-and shared between processes, the memory estimate of a chunk, the dtype cast of a
-float64-calibrated pytree, and the scenario mesh (`local_mesh`, `_per_device`)."""
+"""Host-side helpers of the sweeps (no kernel): how chunks are cut and shared between
+processes, the memory estimate of a chunk, the dtype cast of a float64-calibrated pytree,
+and the scenario mesh (`local_mesh`, `per_device`)."""
 
 from __future__ import annotations
 
 import math
+import os
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-ROC_SCALES: tuple[float, ...] = (0.0, *(10.0 ** (k / 20.0) for k in range(-20, 41)), math.inf)
-"""Band scale factors α of the ROC grid: 0, 10^-1 … 10^2 (20 per decade, α = 1 exactly),
-∞."""
+from ._grid import ROC_SCALES
 
 
 def padded_chunk_size(chunk: int, n_devices: int, multiple: int = 1) -> int:
@@ -55,8 +54,6 @@ def available_memory_bytes() -> int | None:
     except OSError:
         pass
     try:
-        import os
-
         return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     except (ValueError, OSError, AttributeError):
         return None
@@ -69,7 +66,7 @@ def local_mesh(devices=None) -> jax.sharding.Mesh:
                              axis_types=(jax.sharding.AxisType.Auto,))
 
 
-def _per_device(fn, mesh, in_specs):
+def per_device(fn, mesh, in_specs):
     """`fn` on each device's slice of the scenario axis (`shard_map`), or `fn` itself
     without a mesh."""
     if mesh is None:

@@ -1,16 +1,18 @@
-"""The sweep's chunk store: finished chunks committed to disk as they complete.
+"""The chunk store: a sweep's finished chunks committed to disk as they complete.
 
-`DIR/chunks/manifest.json` names the sweep (the fingerprint of its normalised config and
-of the detector's leaves, the padded chunk size, the number of chunks); each finished
-chunk is one `DIR/chunks/chunk-<i>.npz` (columnar: the scenario `index` and one array per
-`ScenarioResult` field, rows in scenario order), written to a temporary file and renamed
-(`mvem_jax.atomic_write`), so a chunk file exists exactly when its chunk is complete,
-whenever the run is killed (SIGKILL included). `--resume` reads which chunks exist and
-runs only the others; a changed config or detector is refused (`ResumeMismatchError`).
+`DIR/chunks/manifest.json` names the sweep (a fingerprint of what it runs, the padded
+chunk size, the number of chunks); each finished chunk is one `DIR/chunks/chunk-<i>.npz`
+(columnar: the scenario `index` and one array per `ScenarioResult` field, rows in scenario
+order), written to a temporary file and renamed (`mvem_jax.atomic_write`), so a chunk file
+exists exactly when its chunk is complete, whenever the run is killed (SIGKILL included).
+A store opened with `resume=True` keeps the chunks of the same sweep, so a run can go on
+with the chunks still `missing`; another sweep's chunks are refused
+(`ResumeMismatchError`). A `ChunkStore` is a sink of `run_sweep` (its `write`), and
+`iter_results` reads a finished sweep back chunk by chunk.
 
-Per-chunk NPZ rather than Parquet: the results hold fixed-shape 2-D fields (the ROC counts
-per band scale, the 7 x 7 confusion counts) that NPZ keeps as plain arrays bit for bit,
-with NumPy alone (no new dependency); `iter_results` reads them back chunk by chunk.
+NPZ rather than Parquet: the results hold fixed-shape 2-D fields (the ROC counts per band
+scale, the 7 x 7 confusion counts) that NPZ keeps as plain arrays bit for bit, with NumPy
+alone.
 """
 
 from __future__ import annotations
@@ -22,16 +24,19 @@ from pathlib import Path
 
 import numpy as np
 
+import mvem_jax as mj
+
 STORE_DIR = "chunks"
 STORE_VERSION = 1
 _CHUNK_RE = re.compile(r"^chunk-(\d+)\.npz$")
 
 
 class ResumeMismatchError(ValueError):
-    """`--resume` into a folder whose finished chunks belong to another sweep."""
+    """A resumed store whose finished chunks belong to another sweep."""
 
 
 def chunk_path(store: Path, i: int) -> Path:
+    """The file of chunk `i` in the store folder `store`."""
     return store / f"chunk-{i:06d}.npz"
 
 
@@ -52,17 +57,16 @@ class ChunkStore:
     **Arguments:**
 
     - `out`: the sweep's output folder.
-    - `fingerprint`: SHA-256 of the normalised config and the detector's leaves.
-    - `config`: the normalised config (`SweepConfig.as_dict`), to name what changed.
-    - `detector_sha256`: the detector's leaves' SHA-256.
+    - `fingerprint`: a digest of everything that fixes the results (e.g. the SHA-256 of
+      the sweep's settings and of the detector's leaves).
+    - `config`: the sweep's settings as JSON data, to name what changed.
+    - `detector_sha256`: the SHA-256 of the detector's leaves.
     - `chunk`: the padded chunk size; `n_chunks`, `n_scenarios`: of the whole grid.
     - `resume`: keep the finished chunks of the same sweep (else they are removed).
     """
 
     def __init__(self, out: Path, *, fingerprint: str, config: dict, detector_sha256: str,
                  chunk: int, n_chunks: int, n_scenarios: int, resume: bool):
-        import mvem_jax as mj
-
         self.dir = Path(out) / STORE_DIR
         self.chunk, self.n_chunks, self.n_scenarios = chunk, n_chunks, n_scenarios
         self.manifest = {"store_version": STORE_VERSION, "fingerprint": fingerprint,
@@ -90,25 +94,26 @@ class ChunkStore:
     def _check_same(self, old: dict) -> None:
         where = self.dir / "manifest.json"
         if old.get("store_version") != STORE_VERSION:
-            raise ResumeMismatchError(f"--resume: {where} has store version "
+            raise ResumeMismatchError(f"cannot resume: {where} has store version "
                                       f"{old.get('store_version')}, not {STORE_VERSION}")
         if old.get("detector_sha256") != self.manifest["detector_sha256"]:
             raise ResumeMismatchError(
-                f"--resume: the detector changed since the interrupted run ({where}: leaves "
-                f"SHA-256 {str(old.get('detector_sha256'))[:12]}..., now "
-                f"{self.manifest['detector_sha256'][:12]}...); rerun without --resume")
+                f"cannot resume: the detector changed since the interrupted run ({where}: "
+                f"leaves SHA-256 {str(old.get('detector_sha256'))[:12]}..., now "
+                f"{self.manifest['detector_sha256'][:12]}...); run afresh instead of "
+                "resuming")
         changed = _diff_keys(old.get("config", {}), self.manifest["config"])
         if changed or old.get("fingerprint") != self.manifest["fingerprint"]:
             raise ResumeMismatchError(
-                f"--resume: the config changed since the interrupted run ({where}); "
-                f"changed: {', '.join(changed) or 'fingerprint'}; rerun without --resume")
+                f"cannot resume: the config changed since the interrupted run ({where}); "
+                f"changed: {', '.join(changed) or 'fingerprint'}; run afresh instead of "
+                "resuming")
         for k in ("chunk", "n_chunks", "n_scenarios"):
             if old.get(k) != self.manifest[k]:
                 raise ResumeMismatchError(
-                    f"--resume: the interrupted run cut the grid into chunks of "
+                    f"cannot resume: the interrupted run cut the grid into chunks of "
                     f"{old.get('chunk')} scenarios, this one into {self.manifest['chunk']} "
-                    f"(another device count?); resume with the same devices, or rerun "
-                    f"without --resume")
+                    f"(another device count?); resume with the same devices, or run afresh")
 
     def _finished(self) -> list[int]:
         done = []
@@ -130,12 +135,11 @@ class ChunkStore:
         return self._finished()
 
     def bounds(self, i: int) -> tuple[int, int]:
+        """The scenarios [start, stop) of chunk `i`."""
         return i * self.chunk, min((i + 1) * self.chunk, self.n_scenarios)
 
     def write(self, i: int, results: dict[str, np.ndarray]) -> None:
         """Commit chunk `i` (its real rows only), atomically."""
-        import mvem_jax as mj
-
         start, stop = self.bounds(i)
         n = stop - start
         arrays = {k: np.asarray(v)[:n] for k, v in results.items()}
@@ -150,6 +154,7 @@ class ChunkStore:
         mj.atomic_write(chunk_path(self.dir, i), write)
 
     def read(self, i: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Chunk `i`'s `(index, {field: array})`, checked to hold its own scenarios."""
         start, stop = self.bounds(i)
         with np.load(chunk_path(self.dir, i)) as z:
             index = z["index"]
@@ -160,13 +165,14 @@ class ChunkStore:
         return index, res
 
     def missing(self) -> list[int]:
+        """The chunks still to run (sorted)."""
         have = set(self._finished())
         return [i for i in range(self.n_chunks) if i not in have]
 
 
 def iter_results(out) -> Iterator[tuple[np.ndarray, dict[str, np.ndarray]]]:
     """The per-scenario results of a finished sweep in `out`, chunk by chunk in scenario
-    order: `(index, {field: array})` (what `scenarios.csv` is written from)."""
+    order: `(index, {field: array})`, the fields of `ScenarioResult`."""
     store = Path(out) / STORE_DIR
     man = json.loads((store / "manifest.json").read_text())
     for i in range(man["n_chunks"]):

@@ -1,97 +1,31 @@
-"""The sweep's outputs: `scenarios.csv` rows and `summary.json` from streaming aggregates.
+"""The summary of a sweep from streaming aggregates: per fault and magnitude the detection
+probability, delays, rates and isolation; per fault the minimum detectable fault and the
+ROC; the confusion matrix; with an `EngineSpec`, the fleet's fault-free FAR.
 
 `SummaryAccumulator` takes the results chunk by chunk (any chunk size, in scenario order)
 and keeps only per-cell counts and sums (a cell is one fault and one signed magnitude),
 the histogram of the detection delays of each cell (its distinct values are bounded by the
 samples per scenario, so the 90th percentile is exact), the ROC counts per fault and the
-confusion counts: its memory does not grow with the number of scenarios.
+confusion counts: its memory does not grow with the number of scenarios. `protocol`
+states how every number is computed.
 """
 
 from __future__ import annotations
 
 import collections
-import csv
-import io
 import math
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-CSV_COLUMNS = ("fault", "magnitude", "onset_s", "seed", "schedule_id", "status", "detected",
-               "delay_s", "tdr", "far", "isolated_as", "isolated", "isolation_delay_s",
-               "duration_s", "noise", "peak_score", "scenario")
-MAX_FAILED_LISTED = 1000  # summary.json lists the first failed scenarios (all are counted)
+import mvem_jax as mj
+
+from .. import minimum_detectable_fault, roc_auc, tdr_at_far
+from ._engine import EngineSpec
+from ._grid import ScenarioGrid, SweepSpec
+
+MAX_FAILED_LISTED = 1000  # the summary lists the first failed scenarios (all are counted)
 MDF_MIN_DETECTED, MDF_MAX_FAR = 0.9, 0.01  # fdi.minimum_detectable_fault's defaults
-
-
-def _f(x) -> str:
-    x = float(x)
-    return "" if math.isnan(x) else repr(x)
-
-
-def _d(x) -> str:
-    """A delay: a multiple of dt, rounded to 1e-9 s (so 1.2000000000000002 reads 1.2)."""
-    x = float(x)
-    return "" if math.isnan(x) else repr(round(x, 9))
-
-
-def _b(x) -> str:
-    return "true" if bool(x) else "false"
-
-
-def csv_columns(grid) -> tuple[str, ...]:
-    """The `scenarios.csv` header: `CSV_COLUMNS`, then one `param_<name>` column per
-    dispersed parameter of the plants (`param_<name>_<i>` per component of a vector)."""
-    from fdi._sweep_engine import param_columns
-
-    return CSV_COLUMNS + tuple(c for c, _, _ in param_columns(grid.engine))
-
-
-def csv_rows(grid, index: np.ndarray, res: dict, spec) -> list[list[str]]:
-    """The `scenarios.csv` rows of the scenarios `index` (deterministic formatting)."""
-    import mvem_jax as mj
-    from fdi._sweep_engine import param_values
-
-    classes = ("no_fault", *mj.FAULT_NAMES)
-    rows = []
-    for r, i in enumerate(index):
-        ok = bool(res["ok"][r])
-        mag = float(grid.magnitude[i])
-        k_on, k_off = int(grid.k_on[i]), int(grid.k_off[i])
-        faulty = mag != 0
-        rows.append([
-            mj.FAULT_NAMES[int(grid.fault[i])], repr(mag), repr(round(k_on * spec.dt, 9)),
-            str(int(grid.seed[i])), str(int(grid.schedule_id[i])),
-            "ok" if ok else "failed",
-            _b(res["detected"][r]) if ok else "",
-            _d(res["delay_s"][r]), _f(res["tdr"][r]), _f(res["far"][r]),
-            classes[int(res["isolated_as"][r])] if ok else "",
-            _b(res["isolated"][r]) if ok and faulty else "",
-            _d(res["isolation_delay_s"][r]),
-            repr(round((k_off - k_on) * spec.dt, 9)), repr(float(grid.noise[i])),
-            _f(res["peak_score"][r]), str(int(i)),
-            *(repr(v) for v in param_values(grid.engine, int(i))),
-        ])
-    return rows
-
-
-def _csv_text(rows) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(CSV_COLUMNS)
-    w.writerows(rows)
-    return buf.getvalue()
-
-
-def _write_text(path: Path, text: str) -> None:
-    import mvem_jax as mj
-
-    def write(tmp):
-        with open(tmp, "w", newline="") as f:
-            f.write(text)
-
-    mj.atomic_write(path, write)
 
 
 def _none(x):
@@ -104,12 +38,12 @@ def _ratio(a, b):
 
 
 def mag_key(m: float) -> str:
-    """The JSON key of a magnitude in `per_fault[NAME]`."""
+    """The key of a magnitude in the summary's `per_fault[NAME]`."""
     return repr(float(m))
 
 
 def mdf_value(mdf: float | None, tried) -> float | dict:
-    """`summary.json`'s `mdf`: a number when a smaller magnitude than the MDF was tried and
+    """The summary's `mdf`: a number when a smaller magnitude than the MDF was tried and
     missed (the MDF is bracketed), else an explicit bound, never a bare null:
 
     - `{"value": null, "bound": "below", "smallest_tried": x}`: even the smallest |f|
@@ -134,12 +68,14 @@ _SUMS = ("n", "n_failed", "n_ok", "n_detected_scen", "n_isolated", "n_success",
 
 class SummaryAccumulator:
     """Streaming aggregates of a sweep (module docstring): `add` each chunk's results in
-    scenario order, then `summary(cfg)`."""
+    scenario order, then `summary()`.
 
-    def __init__(self, grid, spec):
-        import mvem_jax as mj
+    **Arguments:** the `grid` and `spec` of the sweep, and its `engine` (an `EngineSpec`,
+    or None: no fleet block).
+    """
 
-        self.grid, self.spec = grid, spec
+    def __init__(self, grid: ScenarioGrid, spec: SweepSpec, engine: EngineSpec | None = None):
+        self.grid, self.spec, self.engine = grid, spec, engine
         self.cells: dict[tuple[int, float], dict] = {}
         for fi, m in sorted({(int(f), float(m)) for f, m in
                              _unique_pairs(grid.fault, grid.magnitude)}):
@@ -150,7 +86,7 @@ class SummaryAccumulator:
         self.confusion = np.zeros((len(mj.FAULT_NAMES) + 1,) * 2, np.int64)
         self.n_scenarios = self.n_failed = 0
         self.failed: list[int] = []
-        # the fault-free samples of every ok scenario (the fleet's FAR, `[engine]`)
+        # the fault-free samples of every ok scenario (the fleet's FAR)
         self.free = {"n_fault_free": 0, "n_false_alarms": 0, "worst_far": -1.0,
                      "worst_scenario": None, "n_ok": 0}
 
@@ -203,8 +139,6 @@ class SummaryAccumulator:
     def _mdf(self, fi: int, sign: int | None):
         """`fdi.minimum_detectable_fault` over the cell counts of fault `fi` (one row per
         ok scenario, rebuilt from the counts: detected & FAR ok, or not)."""
-        import fdi
-
         mags, succ = [], []
         for (f, m), cell in self.cells.items():
             if f != fi or m == 0 or (sign is not None and np.sign(m) != sign):
@@ -213,15 +147,13 @@ class SummaryAccumulator:
             succ += [True] * cell["n_success"] + [False] * (cell["n_ok"] - cell["n_success"])
         if not mags:
             return None, []
-        mdf = fdi.minimum_detectable_fault(np.asarray(mags), np.asarray(succ),
+        mdf = minimum_detectable_fault(np.asarray(mags), np.asarray(succ),
                                            np.zeros(len(mags)), min_detected=MDF_MIN_DETECTED,
                                            max_far=MDF_MAX_FAR)
         return mdf, sorted(set(mags))
 
     def per_fault(self) -> dict:
-        import fdi
-        import mvem_jax as mj
-
+        """The summary's `per_fault` tables (one per fault of the grid)."""
         scales = np.asarray(self.spec.roc_scales)
         out: dict[str, Any] = {}
         for fi in sorted({f for f, _ in self.cells}):
@@ -254,24 +186,22 @@ class SummaryAccumulator:
             auc = roc = None
             if r["n_faulty"] > 0 and r["n_free"] > 0:
                 far_c, tdr_c = r["fa"] / r["n_free"], r["det"] / r["n_faulty"]
-                auc = float(fdi.roc_auc(far_c, tdr_c))
+                auc = float(roc_auc(far_c, tdr_c))
                 roc = {"scale": [_none(s) for s in scales], "far": far_c.tolist(),
                        "tdr": tdr_c.tolist(),
-                       "tdr_at_far_1pct": float(fdi.tdr_at_far(far_c, tdr_c, 0.01))}
+                       "tdr_at_far_1pct": float(tdr_at_far(far_c, tdr_c, 0.01))}
             table.update(magnitudes=mags, mdf=mdf_value(mdf, tried), mdf_by_sign=signed,
                          auc=auc, roc=roc)
             out[mj.FAULT_NAMES[fi]] = table
         return out
 
-    def fleet(self, cfg) -> dict:
-        """`summary.json`'s `fleet` block: the fleet's fault-free FAR, pooled over the
+    def fleet(self) -> dict:
+        """The summary's `fleet` block: the fleet's fault-free FAR, pooled over the
         fault-free samples of every ok scenario, and the worst scenario's."""
-        from ._sweep_config import engine_dict
-
         fr = self.free
         worst = fr["worst_scenario"]
         return {
-            "engine": engine_dict(cfg.engine),
+            "engine": self.engine.as_dict(),
             "n_engines": self.n_scenarios,
             "far_fault_free": _ratio(fr["n_false_alarms"], fr["n_fault_free"]),
             "far_fault_free_worst": None if worst is None else fr["worst_far"],
@@ -285,16 +215,13 @@ class SummaryAccumulator:
                           "(its scenario index)",
         }
 
-    def summary(self, cfg) -> dict:
-        """`summary.json`'s tables, the confusion matrix, the counts and the protocol;
-        with an `[engine]` table, the `fleet` block too."""
-        import mvem_jax as mj
-
-        spec = self.spec
+    def summary(self) -> dict:
+        """The per-fault tables, the confusion matrix, the counts and the protocol; with
+        an `engine`, the `fleet` block too."""
         counts = self.confusion
         col = counts.sum(0, keepdims=True)
         conf = np.where(col > 0, counts / np.maximum(col, 1), np.nan)
-        extra = {} if getattr(cfg, "engine", None) is None else {"fleet": self.fleet(cfg)}
+        extra = {} if self.engine is None else {"fleet": self.fleet()}
         return {"per_fault": self.per_fault()} | extra | {
             "confusion": {"labels": ["no_fault", *mj.FAULT_NAMES],
                           "matrix": [[_none(v) for v in row] for row in conf],
@@ -305,8 +232,7 @@ class SummaryAccumulator:
             "n_scenarios": self.n_scenarios,
             "n_failed": self.n_failed,
             "failed_scenarios": self.failed,
-            "protocol": _protocol(spec),
-            "config": cfg.as_dict(),
+            "protocol": protocol(self.spec),
         }
 
 
@@ -315,7 +241,9 @@ def _unique_pairs(fault, mag):
     return [tuple(p) for p in np.unique(pairs, axis=0)]
 
 
-def _protocol(spec) -> dict:
+def protocol(spec: SweepSpec) -> dict:
+    """How the summary's numbers are computed, in words, with the spec's warm-up, grace
+    and sampling."""
     return {
         "n_samples": spec.n_samples, "dt_s": spec.dt, "warmup_samples": spec.warmup,
         "grace_samples": spec.grace,
@@ -346,9 +274,10 @@ def _protocol(spec) -> dict:
     }
 
 
-def summarise(grid, res: dict, spec, cfg) -> dict:
-    """`summary.json`'s per-fault tables, the confusion matrix and the counts, from the
-    results of every scenario (index order); failed scenarios are counted, not averaged."""
-    acc = SummaryAccumulator(grid, spec)
+def summarise(grid: ScenarioGrid, res: dict, spec: SweepSpec,
+              engine: EngineSpec | None = None) -> dict:
+    """The summary (`SummaryAccumulator.summary`) from the results of every scenario
+    (index order); failed scenarios are counted, not averaged."""
+    acc = SummaryAccumulator(grid, spec, engine)
     acc.add(np.arange(grid.size), res)
-    return acc.summary(cfg)
+    return acc.summary()

@@ -1,9 +1,10 @@
 """`mvem-fdi sweep --config FILE.toml --out DIR`: a batch fault-scenario sweep.
 
-The config (TOML, docs/architecture.md) names the detector, the throttle schedule, the faults
-with their signed magnitudes, onsets and duration, the seeds, the noise, dt, samples and
-the chunk size. The grid (fault × magnitude × onset × schedule × seed) runs in compiled,
-sharded chunks (`fdi._sweep`), and this writes:
+The config (TOML) names the detector, the throttle schedule, the faults with their signed
+magnitudes, onsets and duration, the seeds, the noise, dt, samples and the chunk size. The
+grid (fault × magnitude × onset × schedule × seed) runs in compiled, sharded chunks
+(`fdi.sweep.run_sweep`, with the chunk store `fdi.sweep.ChunkStore` as its sink), and
+this writes:
 
 - `DIR/scenarios.csv`: one row per scenario (fault, magnitude, onset_s, seed,
   schedule_id, status, detected, delay_s, tdr, far, isolated_as, isolated,
@@ -33,7 +34,8 @@ seeds = 4               # throttle/noise realisations per grid point
 noise = "default"       # or a number: the relative sensor-noise std ("default" = 0.002)
 chunk = 1024            # scenarios per compiled call
 seed = 0                # optional: base seed of the realisations
-warmup_samples = 50     # optional: not scored at the start (default: the detector's)
+warmup_samples = 50     # optional: not scored at the start (default: [adapt]
+                        # learn_samples, else the detector's training warm-up, else 50)
 grace_samples = 50      # optional: after a fault, not scored as false alarms
 dtype = "float64"       # optional: or "float32" (engine, detector and scoring; about
                         # twice as fast on a CPU, within the accuracy contract)
@@ -58,7 +60,7 @@ onsets_s = [50.0, 120.0]
 duration_s = 5.0                  # inf = to the end of the run
 
 [engine]                # optional: the plant of each scenario (absent: the nominal
-                        # engine and model, the sweep of before, bit for bit)
+                        # engine and model)
 dispersion = { V_i = 0.03, I_ac = 0.05 }  # relative std per EngineParams field
                         # (mvem_jax.PARAM_NAMES; default {}: no dispersion)
 distribution = "normal" # or "uniform" (the same std)
@@ -93,11 +95,11 @@ a std must be finite and >= 0. Adding a `[[fault]]` entry renumbers the scenario
 after it and so redraws their engines.
 
 Outputs stream to disk: each finished chunk is committed at once to
-`DIR/chunks/chunk-<i>.npz` (with `DIR/chunks/manifest.json`; `_sweep_store`), and
-`scenarios.csv` and `summary.json` are written from those files one chunk at a time
-(streaming aggregates), so memory does not grow with the number of scenarios.
+`DIR/chunks/chunk-<i>.npz` (with `DIR/chunks/manifest.json`; `fdi.sweep.ChunkStore`),
+and `scenarios.csv` and `summary.json` are written from those files one chunk at a time
+(`fdi.sweep.SummaryAccumulator`), so memory does not grow with the number of scenarios.
 `scenarios.csv` is written up to 200 000 scenarios (`--csv always|never` overrides);
-`iter_results(DIR)` reads the chunks back. A sweep killed at any point (SIGKILL
+`fdi.sweep.iter_results(DIR)` reads the chunks back. A sweep killed at any point (SIGKILL
 included) continues with `--resume`, which runs only the missing chunks and refuses a
 changed config or detector; the result equals an uninterrupted run's but for `timings`
 (and the detector's `cached` flag). A changed `[engine]` table counts as a changed
@@ -111,7 +113,7 @@ Several processes (one machine or several; nothing needs a shared folder):
         --num-processes 2 --process-id 1
 
 Each process calls `jax.distributed.initialize`, and the processes meet only in JAX's
-multi-host collectives (`_sweep_dist`): process 0 loads or trains the detector and
+multi-host collectives (`_dist`): process 0 loads or trains the detector and
 broadcasts it; in each round every process runs one chunk on its local devices and the
 results reach process 0 by `process_allgather`; process 0 alone keeps the chunk store,
 shows the global progress (with an ETA) and writes the outputs into its `--out`. Any
@@ -126,42 +128,58 @@ import os
 import sys
 import time
 
-from ._argtypes import integer, real
-from ._sweep_config import (  # noqa: F401  (the public names of `fdi.commands.sweep`)
+import jax
+
+from fdi.sweep import ResumeMismatchError, iter_results, mag_key, mdf_value, summarise
+
+from .._argtypes import integer, real
+from .._runtime import configure
+from . import _dist, _run
+from ._config import (
+    DEFAULT_GRACE,
     DEFAULT_NOISE,
+    DEFAULT_WARMUP,
+    MEMORY_FRACTION,
+    SweepConfig,
+    check_memory,
+    load_config,
+    parse_config,
+    resolve,
+)
+from ._dist import ProcessLostError
+from ._out import (
+    CSV_AUTO_MAX,
+    CSV_COLUMNS,
+    FORMAT_VERSION,
+    PartsIncompleteError,
+    csv_columns,
+    csv_rows,
+    finish,
+)
+from ._run import get_detector
+from ._schema import (
     DEFAULT_PRBS_AMPLITUDE,
     LEAK_RANGE,
     MAG_RANGE,
-    MEMORY_FRACTION,
     ChunkTooLargeError,
     EmptyGridError,
     EngineConfigError,
     MagnitudeRangeError,
     ModelNotFoundError,
-    SweepConfig,
     SweepConfigError,
     UnknownKeyError,
-    check_memory,
-    load_config,
-    parse_config,
 )
-from ._sweep_dist import ProcessLostError
-from ._sweep_out import (  # noqa: F401
-    CSV_COLUMNS,
-    csv_columns,
-    csv_rows,
-    mag_key,
-    mdf_value,
-    summarise,
-)
-from ._sweep_run import (  # noqa: F401
-    CSV_AUTO_MAX,
-    FORMAT_VERSION,
-    PartsIncompleteError,
-    finish,
-    get_detector,
-)
-from ._sweep_store import ResumeMismatchError, iter_results  # noqa: F401
+
+__all__ = [
+    "CSV_AUTO_MAX", "CSV_CHOICES", "CSV_COLUMNS", "DEFAULT_GRACE", "DEFAULT_NOISE",
+    "DEFAULT_PRBS_AMPLITUDE", "DEFAULT_WARMUP", "FORMAT_VERSION", "LEAK_RANGE", "MAG_RANGE",
+    "MEMORY_FRACTION", "ChunkTooLargeError", "EmptyGridError", "EngineConfigError",
+    "MagnitudeRangeError", "ModelNotFoundError", "PartsIncompleteError", "ProcessLostError",
+    "ResumeMismatchError", "SweepConfig", "SweepConfigError", "UnknownKeyError",
+    "add_parser", "check_memory", "cmd_sweep", "csv_columns", "csv_rows", "finish",
+    "get_detector", "iter_results", "load_config", "mag_key", "main", "mdf_value",
+    "parse_config", "resolve", "summarise",
+]
 
 CSV_CHOICES = {"auto": None, "always": True, "never": False}
 
@@ -191,8 +209,6 @@ def main(config_path, out_dir, *, coordinator: str | None = None, num_processes:
 
     **Returns:** the summary (process 0), or a short record of the process's share.
     """
-    import jax
-
     jax.config.update("jax_enable_x64", True)
     t_start = time.perf_counter()
     if not isinstance(num_processes, int) or num_processes < 1:
@@ -209,22 +225,15 @@ def main(config_path, out_dir, *, coordinator: str | None = None, num_processes:
         if not coordinator or ":" not in coordinator:
             raise SweepConfigError("--coordinator HOST:PORT is required with --num-processes "
                                    "> 1")
-        # Before anything else touches JAX (importing mvem_jax creates arrays, which starts
-        # the backend).
-        from . import _sweep_dist
-
-        _sweep_dist.initialize(coordinator, num_processes, process_id,
+        # before anything starts the JAX backend
+        _dist.initialize(coordinator, num_processes, process_id,
                                init_timeout_s=wait_timeout_s,
                                heartbeat_timeout_s=heartbeat_timeout_s)
-    from . import _sweep_run
-
-    result = _sweep_run.run(config_path, out_dir, num_processes=num_processes,
+    result = _run.run(config_path, out_dir, num_processes=num_processes,
                             process_id=process_id, merge_only=merge_only, resume=resume,
                             write_csv=CSV_CHOICES[csv], verbose=verbose, t_start=t_start)
     if multi:  # every process got here: the last collective succeeded
-        from . import _sweep_dist
-
-        _sweep_dist.barrier("mvem-fdi sweep: outputs written")
+        _dist.barrier("mvem-fdi sweep: outputs written")
         jax.distributed.shutdown()
     return result
 
@@ -266,9 +275,7 @@ def add_parser(subparsers):
 
 
 def cmd_sweep(args) -> int:
-    from ._runtime import configure  # float64 + the persistent compilation cache
-
-    configure()
+    configure()  # float64, the persistent compilation cache, the host devices
     multi = args.num_processes > 1 and not args.merge
     try:
         main(args.config, args.out, coordinator=args.coordinator,
@@ -285,16 +292,3 @@ def cmd_sweep(args) -> int:
         os._exit(2 if isinstance(e, ValueError) else 3)
     return 0
 
-
-if __name__ == "__main__":
-    import argparse
-
-    ap = argparse.ArgumentParser(prog="python -m fdi.commands.sweep")
-    sub = ap.add_subparsers(dest="command", required=True)
-    add_parser(sub)
-    a = ap.parse_args(["sweep", *sys.argv[1:]])
-    try:
-        sys.exit(a.func(a))
-    except ValueError as e:
-        print(f"sweep: error: {e}", file=sys.stderr)
-        sys.exit(2)

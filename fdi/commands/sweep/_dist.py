@@ -8,15 +8,16 @@ but it assumes every process has as many devices as the others.
 
 1. `check_same`: the processes' configs agree (the SHA-256 of the normalised config).
 2. `share_detector`: process 0 loads or trains the detector; its two files
-   (`fdi.save_detector`'s format) go to every process by `broadcast_one_to_all`, and each
+   (`fdi.save_detector`'s format) go to every process by `broadcast_bytes`, and each
    loads them from a temporary folder (the leaves' SHA-256 is checked). One training, not
    P: training is the slow part of a small sweep, and a bit-identical copy needs no
    argument about determinism across hosts.
 3. `broadcast_todo`: process 0's chunk store says which chunks are still to run.
-4. Rounds (`gather_round`): in round r, process p runs the chunk todo[r·P + p] (or
-   nothing, when the chunks run out: fewer chunks than processes is fine), and the results
-   of the round reach every process by `process_allgather` (fixed shapes: one padded chunk
-   per process); process 0 commits them to its store and advances the global progress bar.
+4. Rounds (`gather_round`, the sink of `fdi.sweep.run_sweep`): in round r, process p runs
+   the chunk todo[r·P + p] (or nothing, when the chunks run out: fewer chunks than
+   processes is fine), and the results of the round reach every process by `allgather`
+   (fixed shapes: one padded chunk per process); process 0 commits them to its store and
+   counts them on the global progress bar.
 
 A process that dies ends the others' collectives with an error (a closed connection: within
 seconds) or, when they are computing, through the distributed service's heartbeat
@@ -31,9 +32,15 @@ import json
 import tempfile
 from pathlib import Path
 
+import jax
 import numpy as np
 
-DETECTOR_FILES = ("detector.json", "detector.eqx")  # fdi._detector_io's two files
+import fdi
+from fdi.sweep import empty_results
+
+from ._schema import SweepConfigError
+
+DETECTOR_FILES = ("detector.json", "detector.eqx")  # the two files of fdi.save_detector
 
 
 class ProcessLostError(RuntimeError):
@@ -45,8 +52,6 @@ _LOST = ("gloo", "connection", "unavailable", "deadline", "peer", "heartbeat", "
 
 
 def _collective(fn, what: str):
-    import jax
-
     try:
         return fn()
     except (ValueError, RuntimeError) as e:
@@ -65,8 +70,6 @@ def _process_mesh():
     """A 1-D mesh with one device per process (its first), in process order: the
     collectives below move host data, so every process counts once whatever its device
     count (`process_allgather` assumes equal counts)."""
-    import jax
-
     first: dict = {}
     for d in sorted(jax.devices(), key=lambda d: d.id):
         first.setdefault(d.process_index, d)
@@ -76,8 +79,6 @@ def _process_mesh():
 def allgather(tree):
     """Every process's `tree` (NumPy arrays of one shape per leaf on every process), on
     every process, stacked on a new leading process axis."""
-    import jax
-
     mesh = _process_mesh()
     P = jax.sharding.PartitionSpec
     me = next(d for d in mesh.devices.flat if d.process_index == jax.process_index())
@@ -96,8 +97,6 @@ def allgather(tree):
 
 def _broadcast(x):
     """Process 0's `x` on every process (an all-gather, then process 0's row)."""
-    import jax
-
     return jax.tree.map(lambda a: a[0], allgather(x))
 
 
@@ -105,8 +104,6 @@ def initialize(coordinator: str, num_processes: int, process_id: int, *,
                init_timeout_s: float, heartbeat_timeout_s: float) -> None:
     """`jax.distributed.initialize` (before anything else touches JAX; the coordinator
     binds exactly the given address, not every interface)."""
-    import jax
-
     jax.distributed.initialize(
         coordinator, num_processes, process_id, coordinator_bind_address=coordinator,
         initialization_timeout=int(max(30, init_timeout_s)),
@@ -120,8 +117,6 @@ def check_same(text: str, what: str) -> None:
     every = np.asarray(_collective(lambda: allgather(mine), f"comparing {what}"))
     differ = [p for p in range(every.shape[0]) if not np.array_equal(every[p], every[0])]
     if differ:
-        from ._sweep_config import SweepConfigError
-
         raise SweepConfigError(f"process(es) {differ} have another {what} than process 0: "
                                "give every process the same --config")
 
@@ -139,8 +134,6 @@ def broadcast_bytes(data: bytes | None, what: str) -> bytes:
 
 def share_detector(det, info: dict | None, process_id: int):
     """Process 0's detector on every process: `(detector, info)` (module docstring)."""
-    from fdi._detector_io import load_detector, read_detector_meta
-
     payload = None
     if process_id == 0:
         folder = Path(info["path"])
@@ -158,8 +151,8 @@ def share_detector(det, info: dict | None, process_id: int):
         for name, size in zip(DETECTOR_FILES, head["sizes"]):
             (Path(tmp) / name).write_bytes(data[pos:pos + size])
             pos += size
-        det, meta = load_detector(tmp)  # checks the leaves' SHA-256
-        sha = read_detector_meta(tmp)["leaves_sha256"]
+        det, meta = fdi.load_detector(tmp)  # checks the leaves' SHA-256
+        sha = fdi.read_detector_meta(tmp)["leaves_sha256"]
     if sha != head["info"]["sha256"]:
         raise ProcessLostError("the detector sent by process 0 arrived damaged")
     return det, dict(head["info"], meta=meta, path=f"(process 0) {head['info']['path']}")
@@ -177,8 +170,6 @@ def broadcast_todo(todo: list[int] | None, n_chunks: int) -> list[int]:
 def gather_round(chunk_id: int, results: dict | None, spec, size: int) -> list[tuple]:
     """Every process's `(chunk_id, results)` of this round, on every process, in process
     order; a process without a chunk passes `chunk_id = -1` (and is left out)."""
-    from fdi._sweep import empty_results
-
     tree = empty_results(spec, size)
     n = 0
     if results is not None:

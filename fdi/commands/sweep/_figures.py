@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ._sweep_out import mag_key
+import mvem_jax as mj
+from fdi.sweep import mag_key
 
 
 def write_figures(out: Path, summary: dict) -> list[str]:
@@ -16,8 +17,6 @@ def write_figures(out: Path, summary: dict) -> list[str]:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    import mvem_jax as mj
 
     def save(fig, name, arrays):
         mj.atomic_write(out / name, lambda tmp: fig.savefig(tmp, dpi=110, bbox_inches="tight",

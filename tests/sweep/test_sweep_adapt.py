@@ -1,15 +1,19 @@
 """The sweep's `[adapt]` table: the detector adapted online on each engine
 (`fdi.diagnose_adaptive`) inside the sweep kernel. The config's keys, defaults and errors
-(no sweep: fast); a slow run of the tiny sweep of `test_sweep` with the correction pinned
-at zero against the same sweep without the table, and with a live adaptation against
-`diagnose_adaptive` re-run on one scenario."""
+(no sweep: fast); a slow run of the tiny sweep with the correction pinned at zero against
+the same sweep without the table, and with a live adaptation against `diagnose_adaptive`
+re-run on one scenario."""
 
-import csv
 import tomllib
 
+import jax
 import numpy as np
 import pytest
+from _harness import config_text, rows
 
+import fdi
+import mvem_jax as mj
+from fdi import sweep as fsweep
 from fdi.commands import sweep
 
 HEAD = """
@@ -38,18 +42,25 @@ def _parse(text):
     return sweep.parse_config(tomllib.loads(text), check_model=False)
 
 
+def _settings(a: fdi.Adaptation) -> tuple:
+    return (float(a.forgetting), int(a.hold_off), int(a.learn), float(a.p0), a.features)
+
+
 def test_adapt_keys_defaults_and_warmup():
     cfg = _parse(HEAD + "[adapt]\nlearn_samples = 60\n")
-    assert cfg.adapt == (0.999, 50, 60, 10.0, "output_layer")
-    assert cfg.warmup == 60  # the learning samples are never scored
+    assert isinstance(cfg.adapt, fdi.Adaptation)
+    assert _settings(cfg.adapt) == (0.999, 50, 60, 10.0, "output_layer")
+    assert _settings(cfg.adapt) == _settings(fdi.Adaptation(learn=60))  # the library's
+    assert sweep.resolve(cfg, {}).warmup == 60  # the learning samples are never scored
     assert cfg.as_dict()["adapt"] == {"forgetting": 0.999, "hold_off_samples": 50,
                                       "learn_samples": 60, "p0": 10.0,
                                       "features": "output_layer"}
     every = _parse("warmup_samples = 80\n" + HEAD + '[adapt]\nforgetting = 1\n'
                    'hold_off_samples = 0\nlearn_samples = 0\np0 = 1e-3\nfeatures = "offset"\n')
-    assert (every.adapt, every.warmup) == ((1.0, 0, 0, 1e-3, "offset"), 80)
+    assert (_settings(every.adapt), sweep.resolve(every, {}).warmup) == (
+        (1.0, 0, 0, 1e-3, "offset"), 80)
     plain = _parse(HEAD)
-    assert plain.adapt is None and "adapt" not in plain.as_dict()  # the fingerprint of before
+    assert plain.adapt is None and "adapt" not in plain.as_dict()  # no table, no entry
 
 
 @pytest.mark.parametrize("extra, match", [
@@ -67,8 +78,8 @@ def test_adapt_keys_defaults_and_warmup():
 ])
 def test_adapt_errors_are_named(extra, match):
     with pytest.raises(sweep.SweepConfigError, match=match):
-        _parse(HEAD + "[adapt]\n" + ("" if "learn" in extra else "learn_samples = 0\n")
-               + extra + "\n")
+        sweep.resolve(_parse(HEAD + "[adapt]\n" + ("" if "learn" in extra else
+                                                   "learn_samples = 0\n") + extra + "\n"), {})
 
 
 def test_warmup_below_the_learning_samples_is_refused():
@@ -77,18 +88,11 @@ def test_warmup_below_the_learning_samples_is_refused():
         _parse("warmup_samples = 30\n" + HEAD + "[adapt]\nlearn_samples = 60\n")
 
 
-def _rows(path):
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
 @pytest.fixture(scope="module")
-def adapt_runs(tmp_path_factory):
-    import test_sweep
-
+def adapt_runs(tiny, tmp_path_factory):
     base = tmp_path_factory.mktemp("adapt")
-    det_dir = test_sweep.tiny_detector_dir(base / "det")
-    text = test_sweep.CONFIG.format(detector=f'model = "{det_dir}"')
+    det_dir = tiny["det_dir"]
+    text = config_text(det_dir)
     pinned = text + ("\n[adapt]\nforgetting = 1.0\nhold_off_samples = 0\nlearn_samples = 0\n"
                      "p0 = 1e-30\n")
     live = text + "\n[adapt]\nforgetting = 0.99\nhold_off_samples = 10\nlearn_samples = 30\n"
@@ -104,8 +108,8 @@ def adapt_runs(tmp_path_factory):
 def test_pinned_adaptation_is_the_fixed_detectors_sweep(adapt_runs):
     """P(0) ~ 0 and no forgetting: the correction stays 0, so every scored number equals
     the sweep without the table (same warm-up: 30 samples in both)."""
-    plain = _rows(adapt_runs["plain"][0] / "scenarios.csv")
-    pinned = _rows(adapt_runs["pinned"][0] / "scenarios.csv")
+    plain = rows(adapt_runs["plain"][0] / "scenarios.csv")
+    pinned = rows(adapt_runs["pinned"][0] / "scenarios.csv")
     assert len(plain) == len(pinned) == 10
     for a, b in zip(plain, pinned):
         for k, v in a.items():
@@ -120,41 +124,34 @@ def test_pinned_adaptation_is_the_fixed_detectors_sweep(adapt_runs):
 @pytest.mark.slow
 def test_live_adaptation_rows_are_diagnose_adaptive_rerun(adapt_runs):
     """A scenario of the live-adapted sweep, re-run alone: the closed loop of
-    `fdi._sweep.simulate_one` and `fdi.diagnose_adaptive` give its FAR and alarm count."""
-    import jax
-
-    import fdi
-    import mvem_jax as mj
-    from fdi import _sweep
-    from fdi._scenarios import inputs_of
-
+    `fdi.sweep.simulate_one` and `fdi.diagnose_adaptive` give its FAR and alarm count."""
     out, summary = adapt_runs["live"]
     # the two injector rows (magnitude -0.99: the engine stalls) fail in every variant
     assert summary["n_failed"] == adapt_runs["plain"][1]["n_failed"] == 2
     assert summary["config"]["adapt"]["learn_samples"] == 30
-    rows = _rows(out / "scenarios.csv")
+    got = rows(out / "scenarios.csv")
     det, _ = fdi.load_detector(adapt_runs["det_dir"])
     cfg = sweep.load_config(out.parent / "live.toml")
-    spec = _sweep.SweepSpec(n_samples=cfg.samples, dt=cfg.dt, warmup=cfg.warmup,
-                            grace=cfg.grace, seed=cfg.seed, noise=cfg.noise, adapt=cfg.adapt)
-    grid = _sweep.make_grid(cfg.faults, cfg.schedules, cfg.seeds, spec)
+    spec = fsweep.SweepSpec(n_samples=cfg.samples, dt=cfg.dt, warmup=cfg.warmup,
+                            grace=cfg.grace, seed=cfg.seed, noise=cfg.noise)
+    assert sweep.resolve(cfg, {}) == spec
+    grid = fsweep.make_grid(cfg.faults, cfg.schedules, cfg.seeds, spec)
     params = mj.EngineParams()
     ctrl = mj.default_controller(params)
     for i in (0, 3):  # a fault-free window and a faulty one
         sc = jax.tree.map(lambda x: x[i], grid)
-        traj = _sweep.simulate_one(params, ctrl, sc, spec)
-        d = fdi.diagnose_adaptive(det, fdi.Adaptation(*cfg.adapt), inputs_of(traj),
-                                  traj.y_meas)
-        assert rows[i]["scenario"] == str(i) and rows[i]["status"] == "ok"
+        traj = fsweep.simulate_one(params, ctrl, sc, spec)
+        d = fdi.diagnose_adaptive(det, cfg.adapt, fdi.inputs_of(traj), traj.y_meas)
+        assert got[i]["scenario"] == str(i) and got[i]["status"] == "ok"
         alarm, labels = np.asarray(d.alarm), np.asarray(traj.label)
-        ref = fdi.summarise_scenario(alarm, labels, dt=cfg.dt, warmup=cfg.warmup,
+        ref = fdi.summarise_scenario(alarm, labels, dt=cfg.dt, warmup=spec.warmup,
                                      grace=cfg.grace, decision=np.asarray(d.decision))
-        np.testing.assert_allclose(float(rows[i]["far"]),
+        np.testing.assert_allclose(float(got[i]["far"]),
                                    ref["detection"]["false_alarm_rate"], rtol=1e-12)
         on, off = int(np.asarray(sc.k_on)), int(np.asarray(sc.k_off))
         k = np.arange(cfg.samples)
-        hits = alarm & (k >= cfg.warmup) & (k >= on) & (k < min(off + cfg.grace, cfg.samples))
-        assert (rows[i]["detected"] == "true") == bool(hits.any())
+        hits = alarm & (k >= spec.warmup) & (k >= on) & (k < min(off + cfg.grace, cfg.samples))
+        assert (got[i]["detected"] == "true") == bool(hits.any())
         if hits.any():
-            np.testing.assert_allclose(float(rows[i]["delay_s"]),
+            np.testing.assert_allclose(float(got[i]["delay_s"]),
                                        (np.argmax(hits) - on) * cfg.dt, rtol=1e-9)

@@ -4,32 +4,36 @@ columns against the closed loop re-run on those parameters, the fleet's fault-fr
 `--resume` refusing a changed `[engine]`, and an absent table leaving the sweep as it was.
 
 The default tests run no sweep (config, draws, streaming summary, chunk store: a few
-seconds); the ones that run the tiny sweep of `test_sweep` (its 300-sample shape and its
-tiny detector) are slow-marked.
+seconds); the ones that run the tiny sweep (its 300-sample shape and its tiny detector)
+are slow-marked.
 """
 
-import csv
+import dataclasses
 import json
 import math
+import tomllib
 from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
+from _harness import config_text, rows, spawn_processes, stop
 
 import fdi
 import mvem_jax as mj
-from fdi import _sweep
-from fdi._sweep_engine import (
+from fdi import sweep as fsweep
+from fdi.commands import sweep
+from fdi.commands.sweep import _run
+from fdi.sweep import (
     ENGINE_STREAM,
+    ChunkStore,
     EngineSpec,
+    ResumeMismatchError,
+    SummaryAccumulator,
     draw_engines,
     param_columns,
     sensor_options,
 )
-from fdi.commands import _sweep_run, sweep
-from fdi.commands._sweep_out import SummaryAccumulator, csv_columns, csv_rows
-from fdi.commands._sweep_store import ChunkStore, ResumeMismatchError
 
 HEAD = """
 samples = 300
@@ -65,20 +69,15 @@ sensor_resolution = { speed = 1.0 }
 
 
 def _parse(text: str):
-    import tomllib
-
     return sweep.parse_config(tomllib.loads(text), check_model=False)
 
 
 def _spec(cfg):
-    return _sweep.SweepSpec(n_samples=cfg.samples, dt=cfg.dt, warmup=30, grace=20,
-                            seed=cfg.seed, noise=cfg.noise,
-                            **({} if cfg.engine is None else {"options": cfg.engine.options,
-                                                              "sensors": cfg.engine.sensors}))
+    return sweep.resolve(cfg, {})
 
 
 def _grid(cfg):
-    return _sweep.make_grid(cfg.faults, cfg.schedules, cfg.seeds, _spec(cfg), cfg.engine)
+    return fsweep.make_grid(cfg.faults, cfg.schedules, cfg.seeds, _spec(cfg), cfg.engine)
 
 
 # ------------------------------------------------------------------------------ the config
@@ -86,6 +85,9 @@ def _grid(cfg):
 
 def test_engine_keys_and_defaults():
     cfg = _parse(HEAD + ENGINE)
+    assert _spec(cfg) == fsweep.SweepSpec(n_samples=300, dt=0.1, warmup=30, grace=20, seed=7,
+                                          options=cfg.engine.options,
+                                          sensors=cfg.engine.sensors)
     assert cfg.engine == EngineSpec(dispersion=(("I_ac", 0.05), ("V_i", 0.03),
                                                 ("eta_lam", 0.02)),
                                     distribution="normal", pressure_form="adiabatic",
@@ -108,7 +110,7 @@ def test_engine_keys_and_defaults():
                                                              resolution=(1.0, 0.001, 0, 0))
     assert sensor_options(cfg.engine.sensors) is None  # off: the ideal sensors' kernel
     # an empty table: every default (the nominal plant); an absent one: no `engine` at
-    # all in the normalised config, so its fingerprint is the one of before the table
+    # all in the normalised config (its fingerprint does not change with the table's keys)
     assert _parse(HEAD + "[engine]\n").engine == EngineSpec()
     plain = _parse(HEAD)
     assert plain.engine is None and "engine" not in plain.as_dict()
@@ -150,7 +152,7 @@ def test_engine_errors_are_named(table, match):
 def test_shipped_fleet_config():
     """experiments/configs/fleet.toml: 3 % on every dispersed parameter, the adiabatic
     plant, the paper's six faults at the paper's magnitudes (and a fault-free window)."""
-    cfg = sweep.load_config(Path(__file__).resolve().parents[1] / "experiments" / "configs"
+    cfg = sweep.load_config(Path(__file__).resolve().parents[2] / "experiments" / "configs"
                             / "fleet.toml")
     assert cfg.engine.pressure_form == "adiabatic" and len(cfg.engine.dispersion) >= 5
     assert all(rel == 0.03 for _, rel in cfg.engine.dispersion)
@@ -189,7 +191,7 @@ def test_draw_is_per_scenario_reproducible_and_chunk_independent():
     for size in (1, 3, 4, 8):
         rows = []
         for start in range(0, n, size):
-            chunk, n_real = _sweep.pad_chunk(grid, start, size)
+            chunk, n_real = fsweep.pad_chunk(grid, start, size)
             assert chunk.engine["V_i"].shape == (size,)
             rows.append(chunk.engine["eta_lam"][:n_real])
         np.testing.assert_array_equal(np.concatenate(rows), grid.engine["eta_lam"])
@@ -218,15 +220,15 @@ def test_draw_statistics_and_absent_engine():
     assert draw_engines(EngineSpec(pressure_form="adiabatic"), 0, np.arange(3)) is None
     plain = _grid(_parse(HEAD))
     assert plain.engine is None
-    assert _sweep.pad_chunk(plain, 0, 4)[0].engine is None
+    assert fsweep.pad_chunk(plain, 0, 4)[0].engine is None
 
 
 # ------------------------------------------------------------------------------ outputs
 
 
 def _results(n: int, rng) -> dict:
-    spec = _sweep.SweepSpec(n_samples=300)
-    res = _sweep.empty_results(spec, n)
+    spec = fsweep.SweepSpec(n_samples=300)
+    res = fsweep.empty_results(spec, n)
     res["ok"][:] = True
     res["ok"][2] = False
     res["n_fault_free"][:] = rng.integers(100, 250, n)
@@ -244,23 +246,23 @@ def test_csv_columns_and_fleet_far():
     grid, spec = _grid(cfg), _spec(cfg)
     n = grid.size
     res = _results(n, np.random.default_rng(0))
-    cols = csv_columns(grid)
+    cols = sweep.csv_columns(grid)
     names = ["param_I_ac", "param_V_i", "param_eta_lam_0", "param_eta_lam_1",
              "param_eta_lam_2"]
     assert cols == sweep.CSV_COLUMNS + tuple(names)
     assert [c for c, _, _ in param_columns(grid.engine)] == names
-    rows = csv_rows(grid, np.arange(n), res, spec)
-    for i, row in enumerate(rows):
+    table = sweep.csv_rows(grid, np.arange(n), res, spec)
+    for i, row in enumerate(table):
         got = dict(zip(cols, row))
         assert float(got["param_V_i"]) == grid.engine["V_i"][i]  # repr: exact
         assert [float(got[f"param_eta_lam_{j}"]) for j in range(3)] == \
             grid.engine["eta_lam"][i].tolist()
     # the fleet's fault-free FAR, streamed in two chunks: pooled over the ok scenarios,
     # and the worst ok scenario's
-    acc = SummaryAccumulator(grid, spec)
+    acc = SummaryAccumulator(grid, spec, cfg.engine)
     acc.add(np.arange(0, 4), {k: v[:4] for k, v in res.items()})
     acc.add(np.arange(4, n), {k: v[4:] for k, v in res.items()})
-    fleet = acc.summary(cfg)["fleet"]
+    fleet = acc.summary()["fleet"]
     ok = np.arange(n) != 2
     assert fleet["far_fault_free"] == res["n_false_alarms"][ok].sum() / \
         res["n_fault_free"][ok].sum()
@@ -272,16 +274,16 @@ def test_csv_columns_and_fleet_far():
     # no [engine] table: no fleet block, no param columns
     plain_cfg = _parse(HEAD)
     plain = _grid(plain_cfg)
-    assert csv_columns(plain) == sweep.CSV_COLUMNS
-    assert len(csv_rows(plain, np.arange(n), res, spec)[0]) == len(sweep.CSV_COLUMNS)
-    acc = SummaryAccumulator(plain, spec)
+    assert sweep.csv_columns(plain) == sweep.CSV_COLUMNS
+    assert len(sweep.csv_rows(plain, np.arange(n), res, spec)[0]) == len(sweep.CSV_COLUMNS)
+    acc = SummaryAccumulator(plain, spec, plain_cfg.engine)
     acc.add(np.arange(n), res)
-    assert "fleet" not in acc.summary(plain_cfg)
+    assert "fleet" not in acc.summary()
 
 
 def test_resume_refuses_a_changed_engine(tmp_path):
     def store(cfg, resume):
-        return ChunkStore(tmp_path, fingerprint=_sweep_run._fingerprint(cfg, "d"),
+        return ChunkStore(tmp_path, fingerprint=_run.fingerprint(cfg, "d"),
                           config=cfg.as_dict(), detector_sha256="d", chunk=4, n_chunks=2,
                           n_scenarios=6, resume=resume)
 
@@ -302,20 +304,13 @@ def test_resume_refuses_a_changed_engine(tmp_path):
 # ------------------------------------------------------------------------------ sweeps
 
 
-def _rows(path):
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
 @pytest.fixture(scope="module")
-def fleet_runs(tmp_path_factory):
-    """The tiny sweep of `test_sweep` (no [engine]; an empty [engine]; a fleet on the
-    adiabatic plant, in chunks of 4 and of 3)."""
-    import test_sweep
-
+def fleet_runs(tiny, tmp_path_factory):
+    """The tiny sweep (no [engine]; an empty [engine]; a fleet on the adiabatic plant, in
+    chunks of 4 and of 3)."""
     base = tmp_path_factory.mktemp("fleet")
-    det_dir = test_sweep.tiny_detector_dir(base / "det")
-    text = test_sweep.CONFIG.format(detector=f'model = "{det_dir}"')
+    det_dir = tiny["det_dir"]
+    text = config_text(det_dir)
     fleet = text + ENGINE.replace("{ ", "{ m_at1 = 0.02, ") + SENSORS
     out = {}
     for name, cfg in (("plain", text), ("empty", text + "\n[engine]\n"), ("fleet", fleet),
@@ -334,13 +329,13 @@ def _comparable(s):
 
 
 @pytest.mark.slow
-def test_absent_or_default_engine_is_todays_sweep(fleet_runs):
-    """No [engine] table: the columns and the kernel of before (the grid carries no
-    engine; `test_sweep.test_rows_match_single_scenario_runs` checks those rows against
+def test_absent_or_default_engine_is_the_nominal_sweep(fleet_runs):
+    """No [engine] table: the nominal columns and kernel (the grid carries no engine;
+    `test_sweep_results.test_rows_match_single_scenario_runs` checks those rows against
     `run_scenario`); an [engine] table of defaults gives byte-identical rows."""
     (plain, sp), (empty, se) = fleet_runs["plain"], fleet_runs["empty"]
     assert (plain / "scenarios.csv").read_bytes() == (empty / "scenarios.csv").read_bytes()
-    assert list(_rows(plain / "scenarios.csv")[0]) == list(sweep.CSV_COLUMNS)
+    assert list(rows(plain / "scenarios.csv")[0]) == list(sweep.CSV_COLUMNS)
     assert "fleet" not in sp and "engine" not in sp["config"]
     off = {"speed": 0.0, "pressure": 0.0, "temperature": 0.0, "afr": 0.0}
     assert se["config"]["engine"] == {"dispersion": {}, "distribution": "normal",
@@ -358,7 +353,7 @@ def test_fleet_rows_are_the_plants_they_name(fleet_runs):
     quantisation, diagnosed by the nominal detector; its FAR and peak score are the
     row's."""
     out, summary = fleet_runs["fleet"]
-    rows = _rows(out / "scenarios.csv")
+    table = rows(out / "scenarios.csv")
     det, _ = fdi.load_detector(fleet_runs["det_dir"])
     params0 = mj.EngineParams()
     controller = mj.default_controller(params0)
@@ -376,12 +371,12 @@ def test_fleet_rows_are_the_plants_they_name(fleet_runs):
                                        sensors=sensors)
         return traj, fdi.diagnose(det, fdi.inputs_of(traj), traj.y_meas)
 
-    names = [c for c in rows[0] if c.startswith("param_")]
+    names = [c for c in table[0] if c.startswith("param_")]
     assert names == ["param_I_ac", "param_V_i", "param_eta_lam_0", "param_eta_lam_1",
                      "param_eta_lam_2", "param_m_at1"]
     seen = set()
     checked = 0
-    for row in rows:
+    for row in table:
         vals = {n: float(row[n]) for n in names}
         seen.add(vals["param_V_i"])
         if row["status"] != "ok" or row["scenario"] not in ("0", "3", "7"):
@@ -398,13 +393,13 @@ def test_fleet_rows_are_the_plants_they_name(fleet_runs):
                                    warmup=30, grace=20, decision=np.asarray(d.decision))
         np.testing.assert_allclose(float(row["far"]), s["detection"]["false_alarm_rate"],
                                    rtol=1e-12)
-        score = _sweep.consecutive_score(d.filtered, det.thresholds.lower,
+        score = fdi.consecutive_score(d.filtered, det.thresholds.lower,
                                          det.thresholds.upper, det.n_consecutive)
         peak = np.max(np.asarray(score)[max(k_on, 30):min(k_off + 20, 300)])
         np.testing.assert_allclose(float(row["peak_score"]), peak, rtol=1e-9)
         checked += 1
     assert checked == 3
-    assert len(seen) == len(rows) == summary["n_scenarios"]  # one engine per scenario
+    assert len(seen) == len(table) == summary["n_scenarios"]  # one engine per scenario
 
 
 @pytest.mark.slow
@@ -413,8 +408,8 @@ def test_small_fleet_sweep(fleet_runs):
     its engines do not depend on the chunk size; the fleet block agrees with the rows."""
     (out, s), (out3, s3) = fleet_runs["fleet"], fleet_runs["fleet3"]
     assert s["n_failed"] == fleet_runs["plain"][1]["n_failed"] == 2
-    rows, rows3 = _rows(out / "scenarios.csv"), _rows(out3 / "scenarios.csv")
-    for r, q in zip(rows, rows3, strict=True):
+    table, table3 = rows(out / "scenarios.csv"), rows(out3 / "scenarios.csv")
+    for r, q in zip(table, table3, strict=True):
         for k in r:
             if k == "peak_score":  # another chunk shape vectorises the blocks differently
                 assert (r[k] == q[k] == "") or math.isclose(float(r[k]), float(q[k]),
@@ -423,7 +418,7 @@ def test_small_fleet_sweep(fleet_runs):
                 assert r[k] == q[k], (k, r["scenario"])
     fl = s["fleet"]
     assert s3["fleet"] == fl  # counts: exact whatever the chunking
-    fars = [float(r["far"]) for r in rows if r["status"] == "ok"]
+    fars = [float(r["far"]) for r in table if r["status"] == "ok"]
     assert fl["far_fault_free_worst"] == max(fars)
     assert min(fars) <= fl["far_fault_free"] <= max(fars)
     assert fl["engine"]["pressure_form"] == "adiabatic" == s["config"]["engine"][
@@ -436,22 +431,15 @@ def test_two_processes_see_the_same_fleet(fleet_runs):
     """The fleet sweep on two processes (localhost): process 0's scenarios.csv is the
     one-process run's, param_ columns included, byte for byte (one device each, the same
     chunks), and a --resume of it with another [engine] is refused."""
-    from test_sweep import _free_port, _spawn
-
     base = fleet_runs["base"]
     cfg = base / "fleet.toml"
-    port = _free_port()
-    procs = [_spawn(["--config", str(cfg), "--out", str(base / f"two-{i}"), "--coordinator",
-                     f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i),
-                     "--wait-timeout", "300"], base / f"two-{i}.log") for i in (0, 1)]
+    procs = spawn_processes(cfg, [base / f"two-{i}" for i in (0, 1)],
+                            [base / f"two-{i}.log" for i in (0, 1)],
+                            extra=("--wait-timeout", "300"))
     try:
         rcs = [p.wait(timeout=600) for p, _ in procs]
     finally:
-        for p, log in procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-            log.close()
+        stop(procs)
     assert rcs == [0, 0], (base / "two-0.log").read_text()[-3000:]
     one = fleet_runs["fleet"][0]
     assert (base / "two-0" / "scenarios.csv").read_bytes() == \
@@ -472,15 +460,13 @@ def test_vmap_rollout_runs_the_same_plants():
                  .replace("warmup_samples = 30", "warmup_samples = 10")
                  .replace("onsets_s = [10.0]", "onsets_s = [5.0]") + ENGINE + SENSORS)
     base = _spec(cfg)
-    import dataclasses
-
     grid = _grid(cfg)
-    chunk, _ = _sweep.pad_chunk(grid, 0, 4)
+    chunk, _ = fsweep.pad_chunk(grid, 0, 4)
     params = mj.EngineParams()
     controller = mj.default_controller(params)
     out = {}
     for rollout in ("batched", "vmap"):
         spec = dataclasses.replace(base, rollout=rollout)
-        out[rollout] = jax.jit(lambda c, spec=spec: _sweep.simulate_chunk(
+        out[rollout] = jax.jit(lambda c, spec=spec: fsweep.simulate_chunk(
             params, controller, c, spec).y_meas)(chunk)
     np.testing.assert_allclose(out["vmap"], out["batched"], rtol=1e-9)

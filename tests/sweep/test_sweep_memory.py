@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 FAULTS = ("speed_sensor", "pressure_sensor", "temperature_sensor", "afr_sensor", "injector")
 CONFIG = """
 samples = 40
@@ -55,10 +55,8 @@ def _peak_rss(config: Path, out: Path) -> dict:
 
 
 @pytest.mark.slow
-def test_peak_rss_does_not_grow_with_scenarios(tmp_path):
-    from test_sweep import tiny_detector_dir
-
-    det = tiny_detector_dir(tmp_path / "det")
+def test_peak_rss_does_not_grow_with_scenarios(tiny, tmp_path):
+    det = tiny["det_dir"]
     rss, run_s = {}, {}
     for n in (10_000, 100_000):
         cfg = tmp_path / f"s{n}.toml"

@@ -11,6 +11,7 @@ import signal
 import time
 
 import pytest
+from _harness import config_text, spawn_processes, stop
 
 from fdi.commands import sweep
 
@@ -18,18 +19,12 @@ HEARTBEAT_S = 10
 
 
 @pytest.mark.slow
-def test_dead_process_stops_the_others_and_resume_finishes(tmp_path):
-    from test_sweep import CONFIG, _free_port, _spawn, tiny_detector_dir
-
-    det = tiny_detector_dir(tmp_path / "det")
+def test_dead_process_stops_the_others_and_resume_finishes(tiny, tmp_path):
     cfg = tmp_path / "long.toml"  # 40 scenarios in ten chunks of 4
-    cfg.write_text(CONFIG.format(detector=f'model = "{det}"').replace("seeds = 2",
-                                                                      "seeds = 8"))
-    port = _free_port()
-    procs = [_spawn(["--config", str(cfg), "--out", str(tmp_path / f"p{i}"), "--coordinator",
-                     f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i),
-                     "--heartbeat-timeout", str(HEARTBEAT_S)], tmp_path / f"p{i}.log")
-             for i in (0, 1)]
+    cfg.write_text(config_text(tiny["det_dir"]).replace("seeds = 2", "seeds = 8"))
+    procs = spawn_processes(cfg, [tmp_path / f"p{i}" for i in (0, 1)],
+                            [tmp_path / f"p{i}.log" for i in (0, 1)],
+                            extra=("--heartbeat-timeout", str(HEARTBEAT_S)))
     try:
         first = tmp_path / "p0" / "chunks" / "chunk-000000.npz"
         t0 = time.monotonic()
@@ -41,11 +36,7 @@ def test_dead_process_stops_the_others_and_resume_finishes(tmp_path):
         rc = procs[0][0].wait(timeout=10 * HEARTBEAT_S)
         stopped_s = time.monotonic() - t_kill
     finally:
-        for p, log in procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-            log.close()
+        stop(procs)
     log0 = (tmp_path / "p0.log").read_text()
     assert rc != 0 and stopped_s < 3 * HEARTBEAT_S, (rc, stopped_s, log0[-2000:])
     assert ("another process of the sweep has most likely died" in log0 or
