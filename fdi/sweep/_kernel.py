@@ -41,18 +41,13 @@ from jaxtyping import Array, Bool, Float, Int
 
 import mvem_jax as mj
 
-from .. import (
-    N_CLASSES,
-    Adaptation,
-    Detector,
-    consecutive_score,
-    diagnose,
-    diagnose_adaptive,
-    inputs_of,
-    roc_counts,
-    scenario_metrics,
-)
-from .._scenarios import run_scenario
+from .._detection._detector import Detector, diagnose
+from .._detection._thresholds import consecutive_score
+from .._diagnosis._adapt import Adaptation, diagnose_adaptive
+from .._labels import N_CLASSES
+from .._scenarios import inputs_of, run_scenario
+from .._scoring._metrics import scenario_metrics
+from .._scoring._roc import roc_counts
 from ._engine import NO_SENSORS, plant_params, sensor_options
 from ._grid import STAIRCASE_STEP_DEG, ScenarioGrid, SweepSpec
 from ._host import per_device

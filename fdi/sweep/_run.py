@@ -24,7 +24,8 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-from .. import Adaptation, Detector
+from .._detection._detector import Detector
+from .._diagnosis._adapt import Adaptation
 from ._grid import ScenarioGrid, SweepSpec, pad_chunk
 from ._host import local_mesh, padded_chunk_size
 from ._kernel import ScenarioResult, sweep_kernel, to_host

@@ -20,7 +20,7 @@ import numpy as np
 
 import mvem_jax as mj
 
-from .. import minimum_detectable_fault, roc_auc, tdr_at_far
+from .._scoring._roc import minimum_detectable_fault, roc_auc, tdr_at_far
 from ._engine import EngineSpec
 from ._grid import ScenarioGrid, SweepSpec
 

@@ -3,7 +3,7 @@ bounded time (not after an hour), its finished chunks stay on disk, and a one-pr
 `--resume` finishes the sweep with the rows of an uninterrupted run.
 
 Slow (two subprocesses compile the kernel, then the heartbeat timeout): run with
-`python -m pytest -m slow tests/test_sweep_dist.py`.
+`python -m pytest -m slow tests/sweep/test_sweep_dist.py`.
 """
 
 import json

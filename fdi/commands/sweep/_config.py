@@ -28,7 +28,7 @@ from ._schema import (
     schedule_tables,
 )
 
-DEFAULT_NOISE = 0.002  # the noise the `reproduce` detector is trained with
+DEFAULT_NOISE = fdi.TrainConfig.noise  # the noise the `reproduce` detector is trained with
 DEFAULT_WARMUP = DEFAULT_GRACE = 50  # samples, when neither the config nor the detector says
 MEMORY_FRACTION = 0.8  # of the available RAM one chunk may take
 

@@ -18,9 +18,6 @@ import fdi
 import mvem_jax as mj
 from fdi.sweep import ChunkStore, cast_floats, make_grid, padded_chunk_size, run_sweep
 
-from .._argtypes import output_dir
-from .._reproduce_train import Config as _TrainConfig
-from .._reproduce_train import train as _train
 from . import _dist as dist
 from ._config import SweepConfig, check_memory, load_config, resolve
 from ._out import finish
@@ -29,15 +26,16 @@ from ._schema import EngineConfigError, SweepConfigError
 # ------------------------------------------------------------------------------ detector
 
 
-def _train_config(cfg: SweepConfig) -> _TrainConfig:
-    base = _TrainConfig.quick() if cfg.detector["quick"] else _TrainConfig()
+def _train_config(cfg: SweepConfig) -> fdi.TrainConfig:
+    base = fdi.TrainConfig.quick() if cfg.detector["quick"] else fdi.TrainConfig()
     return dataclasses.replace(base, dt=cfg.dt)
 
 
 def train_detector(cfg: SweepConfig) -> fdi.Detector:
-    """The detector of `[detector] train = "reproduce"`: trained as `mvem-fdi reproduce`
-    trains it (its quick config for `quick`), at the sweep's dt, from `[detector] seed`."""
-    return _train(_train_config(cfg), cfg.detector["seed"]).detector
+    """The detector of `[detector] train = "reproduce"`: `fdi.train_detector` (as
+    `mvem-fdi reproduce` trains it; its quick config for `quick`) at the sweep's dt, from
+    `[detector] seed`."""
+    return fdi.train_detector(_train_config(cfg), cfg.detector["seed"]).detector
 
 
 def _train_meta(cfg: SweepConfig) -> dict:
@@ -117,7 +115,7 @@ def run(config_path, out_dir, *, num_processes: int = 1, process_id: int = 0,
     multi = num_processes > 1 and not merge_only
     lead = process_id == 0
     cfg = load_config(config_path, check_model=lead or not multi)
-    out = output_dir(out_dir)
+    out = mj.output_dir(out_dir)
     if multi:
         dist.check_same(json.dumps(cfg.as_dict(), sort_keys=True), "config")
     devices = jax.local_devices()

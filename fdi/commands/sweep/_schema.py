@@ -14,8 +14,8 @@ import mvem_jax as mj
 from fdi.sweep import EngineSpec, FaultAxis, ScheduleAxis
 
 DEFAULT_PRBS_AMPLITUDE = 5e-5  # kg/s, mvem_jax's default PRBS on the fuel
-MAG_RANGE = (-0.99, 0.99)
-LEAK_RANGE = (0.0, 0.99)
+MAG_RANGE = mj.MAGNITUDE_RANGE
+LEAK_RANGE = (0.0, mj.MAGNITUDE_RANGE[1])
 
 
 # ------------------------------------------------------------------------------ errors
