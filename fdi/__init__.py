@@ -103,6 +103,7 @@ from ._diagnosis._adapt import AdaptiveDiagnosis as AdaptiveDiagnosis
 from ._diagnosis._adapt import adapt_scan as adapt_scan
 from ._diagnosis._adapt import free_run_features as free_run_features
 from ._diagnosis._adapt import diagnose_adaptive as diagnose_adaptive
+from ._diagnosis._adapt import FEATURES as ADAPTATION_FEATURES  # noqa: F401
 
 # --- the classifier and the whole detector (paper Fig. 18)
 from ._models._classifier import FaultClassifier as FaultClassifier
@@ -117,6 +118,7 @@ from ._detection._detector_io import DetectorFormatError as DetectorFormatError
 from ._detection._detector_io import DetectorNotFoundError as DetectorNotFoundError
 from ._detection._detector_io import load_detector as load_detector
 from ._detection._detector_io import save_detector as save_detector
+from ._detection._detector_io import read_detector_meta as read_detector_meta
 from ._diagnosis._sensitivity import TrajectorySignature as TrajectorySignature
 from ._diagnosis._sensitivity import signature_matrix_steady as signature_matrix_steady
 from ._diagnosis._sensitivity import signature_matrix_trajectory as signature_matrix_trajectory
@@ -161,3 +163,5 @@ from ._training._train import train_detector as train_detector
 # one distribution (mvem-fdi) ships both packages: one version, read once by mvem_jax
 from mvem_jax import __version__ as __version__  # noqa: E402
 
+# the public sweep subpackage
+from . import sweep as sweep  # noqa: E402

@@ -235,7 +235,7 @@ def consecutive_score(filtered: Float[Array, "N c"], lower, upper,
     exceedance |e_f − m|/h (as in `band_exceedance`) held for `n_consecutive` samples
     (running minimum; −inf before a run can complete), then the worst channel. Its alarm
     `score > α` is exactly `detect`'s with every band scaled by α about its centre, so
-    sweeping α gives the ROC (`fdi._sweep`) and fixes a FAR budget (`fdi._diagnosis._design`). For
+    sweeping α gives the ROC (`fdi.sweep`) and fixes a FAR budget (`fdi._diagnosis._design`). For
     `n_consecutive = 1` it is `band_exceedance` itself."""
     centre = 0.5 * (lower + upper)
     half = 0.5 * (upper - lower)

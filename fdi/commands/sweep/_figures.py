@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ._sweep_out import mag_key
+import mvem_jax as mj
+from fdi.sweep import mag_key
 
 
 def write_figures(out: Path, summary: dict) -> list[str]:
@@ -17,18 +18,8 @@ def write_figures(out: Path, summary: dict) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    import mvem_jax as mj
-
     def save(fig, name, arrays):
-        mj.atomic_write(out / name, lambda tmp: fig.savefig(tmp, dpi=110, bbox_inches="tight",
-                                                            format="png"))
-        plt.close(fig)
-
-        def write_npz(tmp):
-            with open(tmp, "wb") as f:
-                np.savez(f, **{k: np.asarray(v, dtype=float) for k, v in arrays.items()})
-
-        mj.atomic_write(out / (Path(name).stem + ".npz"), write_npz)
+        mj.save_figure(fig, out / name, {k: np.asarray(v, float) for k, v in arrays.items()})
         return name
 
     pf = summary["per_fault"]
