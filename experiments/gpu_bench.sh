@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Rollout throughput against batch size (1e3..1e6 scenarios, float32) on one GPU, with
-# compile times: `mvem-fdi bench --device gpu` (fdi/commands/_bench_gpu.py).
+# compile times: `mvem-fdi bench --device gpu` (fdi/commands/bench/_gpu.py).
 #
 # On the GPU host, in the project's environment with a CUDA build of JAX, e.g.
 #   pip install -U "jax[cuda12]"

@@ -57,6 +57,7 @@ from ._integrate import FusedRK4 as FusedRK4
 from ._expint import ExpRK4 as ExpRK4
 from ._integrate import Integrator as Integrator
 from ._integrate import integrate_sample as integrate_sample
+from ._checkpoint import checkpointed_scan as checkpointed_scan
 from ._trajectory import Trajectory as Trajectory
 from ._simulate import simulate as simulate
 from ._feedforward import PAPER_TABLE2_FUEL as PAPER_TABLE2_FUEL

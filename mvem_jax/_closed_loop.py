@@ -9,13 +9,13 @@ fuel_k = max(FF(α_k) + excitation_k + PID_k, 0), and holds it with α_k over
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 
+from ._checkpoint import CHECKPOINT_AUTO, checkpoint_block, checkpointed_scan
 from ._checks import check_dt, check_noise_key, check_throttle, check_trace, is_traced
 from ._faults import FaultSet, check_faults, no_faults
 from ._feedforward import FeedForwardTable, calibrate_feedforward
-from ._integrate import Integrator
+from ._integrate import FIXED_STEP_METHODS, Integrator, fixed_steps
 from ._params import EngineParams
 from ._pid import PIDGains, paper_gains, pid_init, pid_update
 from ._sensors import SensorOptions, check_sensors
@@ -23,6 +23,7 @@ from ._simulate import advance, check_trace_lengths, observe, sensor_lag_start
 from ._state import EngineState, Inputs, ModelOptions
 from ._steady import steady_state
 from ._trajectory import Trajectory, all_finite, fault_label
+from ._vector_field import vector_field
 
 STARTS = ("steady", "empty_film")
 
@@ -69,6 +70,7 @@ def simulate_closed_loop(
     noise=0.0,
     key=None,
     sensors: SensorOptions | None = None,
+    checkpoint_every: int | str | None = CHECKPOINT_AUTO,
 ) -> Trajectory:
     """One closed-loop scenario.
 
@@ -88,6 +90,11 @@ def simulate_closed_loop(
     - `sensors`: `SensorOptions`, the plant's sensor lags and quantisation (fields (4,)),
       or `None` (ideal sensors, the default). The ECU's PID and `y_meas` see the
       lagged, quantised readings; `y_true` stays the plant's outputs.
+    - `checkpoint_every`: reverse mode (`jax.grad`) stores the loop's carry every this
+      many samples and re-runs one block at a time on the way back
+      (`mvem_jax.checkpointed_scan`): an int >= 1, `"sqrt"` (default: ceil(√N), memory
+      O(√N) instead of O(N)) or `None` (a plain scan: every sample's intermediates
+      kept). Values, forward mode and `vmap` do not depend on it.
 
     **Returns:** a `Trajectory` with `controller` = `PIDTerms` per sample. `jit`-, `vmap`-
     (over schedules, faults, keys, parameters, gains) and `grad`-able; `ok` flags a
@@ -111,7 +118,8 @@ def simulate_closed_loop(
         _check_fault_windows(faults, t0, t0 + n * dt)
     return _closed_loop(params, controller, jnp.asarray(throttle_deg, dtype),
                         jnp.asarray(fuel_offset_kg_s, dtype), dt, jnp.asarray(t0, dtype),
-                        faults, start, y0, options, integrator, noise, key, sensors)
+                        faults, start, y0, options, integrator, noise, key, sensors,
+                        checkpoint_block(checkpoint_every, n))
 
 
 def _check_arguments(params, controller, throttle_deg, fuel_offset_kg_s, faults, noise, key):
@@ -162,9 +170,20 @@ def _check_fault_windows(faults: FaultSet, t_start, t_end):
                 f"rollout [{t_start}, {t_end}) s")
 
 
+def _advance(params, options, integrator, dt, active, y, t, inputs):
+    """One sample: the fixed-step paths take their solver's steps in a `lax.scan`
+    (`fixed_steps`: the same steps as `diffeqsolve`, the same numbers to rounding, and a
+    reverse pass without `diffeqsolve`'s bounded-loop bookkeeping); the accurate path
+    goes through `advance`."""
+    if integrator.method not in FIXED_STEP_METHODS:
+        return advance(params, options, integrator, dt, active, y, t, inputs)
+    y_next = fixed_steps(vector_field, t, dt, y, (params, inputs, active, options), integrator)
+    return y_next, all_finite(y_next)
+
+
 @eqx.filter_jit
 def _closed_loop(params, controller, throttle, offset, dt, t0, faults, start, y0, options,
-                 integrator, noise, key, sensors):
+                 integrator, noise, key, sensors, every):
     n = throttle.shape[0]
     times = t0 + dt * jnp.arange(n, dtype=throttle.dtype)
     fuel0 = jnp.maximum(controller.table(throttle[0]) + offset[0], 0.0)
@@ -189,13 +208,13 @@ def _closed_loop(params, controller, throttle, offset, dt, t0, faults, start, y0
         if not controller.feedback:
             fuel, pid_next = jnp.maximum(base, 0.0), pid
         inputs = Inputs(a, fuel)
-        y_next, ok_k = advance(params, options, integrator, dt, active, y, t, inputs)
+        y_next, ok_k = _advance(params, options, integrator, dt, active, y, t, inputs)
         rec = (t, a, fuel, y_meas, y_true, afr_inst, active, fault_label(active), y, terms)
         return (y_next, inputs, pid_next, ok & ok_k, lag), rec
 
     carry0 = (y0, u0, pid_init(throttle.dtype), ok0, lag0)
-    (_, _, _, ok, _), rec = jax.lax.scan(body, carry0, (times, jnp.arange(n), throttle,
-                                                        offset))
+    (_, _, _, ok, _), rec = checkpointed_scan(body, carry0, (times, jnp.arange(n), throttle,
+                                                             offset), every)
     t, a, u, y_meas, y_true, afr_inst, active, label, states, terms = rec
     ok = ok & all_finite((y_meas, y_true, u))
     return Trajectory(t, a, u, y_meas, y_true, afr_inst, active, label, states, terms, ok)

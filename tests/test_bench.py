@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 
 import mvem_jax as mj
-from fdi.commands import _numpy_mvem as nm
 from fdi.commands import bench
+from fdi.commands.bench import _numpy_mvem as nm
 
 ROW_KEYS = {"batch", "dtype", "devices", "samples_per_s", "solver_steps_per_s", "compile_s",
             "run_s", "run_median_s", "implementation", "steps_per_sample", "rhs_per_sample",
-            "samples_per_cpu_s", "accuracy_on_timed", "accuracy_by_output"}
+            "samples_per_cpu_s", "accuracy_on_timed", "accuracy_by_state"}
 
 
 def test_numpy_transcription_matches_the_library_vector_field():
@@ -45,7 +45,11 @@ def quick(tmp_path_factory):
 def test_quick_bench_writes_every_documented_key(quick):
     res, out = quick
     on_disk = json.loads(out.read_text())
-    assert on_disk["grad_epoch"]["narx_free_run"]["ratio"] > 0  # measured, not skipped
+    rbf = on_disk["grad_epoch"]["rbf_free_run"]  # measured, not skipped
+    assert rbf["reverse_ratio"] == rbf["reverse"]["run_s"] / rbf["forward"]["run_s"] > 0
+    assert rbf["parameters"] > 15 * 4
+    for part in ("forward", "reverse"):
+        assert rbf[part]["compile_s"] > 0 and rbf[part]["memory"]["peak_mib"] > 0
     for key in ("rollout", "baselines", "rls", "grad_epoch", "machine", "versions",
                 "peak_memory", "ratios", "targets", "accuracy"):
         assert key in on_disk, key
@@ -54,23 +58,25 @@ def test_quick_bench_writes_every_documented_key(quick):
     rows = on_disk["rollout"]
     assert {r["dtype"] for r in rows} == {"float32", "float64"}
     impls = {r["implementation"] for r in rows}
-    assert {"batched_exprk4", "rk4_40"} <= impls and any(i.startswith("diffrax") for i in impls)
+    assert {"batched_exprk4", "rk4_40", "rk4_min"} <= impls
+    assert any(i.startswith("diffrax") for i in impls)
     for r in rows:
         assert ROW_KEYS <= set(r), set(ROW_KEYS) - set(r)
         assert r["samples_per_s"] > 0 and math.isfinite(r["samples_per_s"])
         assert r["ok_fraction"] == 1.0
-        # accuracy on the timed scenarios: a real comparison (not 0, not the reference
-        # against itself), within the contract for every implementation in quick mode
-        assert 0.0 < r["accuracy_on_timed"] < 1e-3, (r["implementation"], r["dtype"])
-        assert r["accuracy_on_timed"] == max(r["accuracy_by_output"].values())
-        assert r["accuracy_scenarios"] == r["batch"]
-    # float32 carries float32 rounding: its error exceeds float64's on the same kernel
+        # accuracy on the timed scenarios (states against the rtol-1e-10 solve): a real
+        # comparison, not 0 (the reference against itself), wide open throttle included
+        assert r["accuracy_on_timed"] > 0.0, (r["implementation"], r["dtype"])
+        assert r["accuracy_on_timed"] == max(r["accuracy_by_state"].values())
+        assert r["accuracy_scenarios"] == r["batch"] and r["accuracy_wot_scenarios"] >= 1
     by = {(r["implementation"], r["dtype"]): r["accuracy_on_timed"] for r in rows}
+    for impl in ("batched_exprk4", "rk4_min"):
+        assert by[(impl, "float64")] <= 1e-3
+    # float32 carries float32 rounding: its error exceeds float64's on the same kernel
     assert by[("batched_exprk4", "float32")] > by[("batched_exprk4", "float64")]
-    # the reference row takes 40 RK4 steps (160 right-hand sides), the default 10 ExpRK4
-    assert by and {(r["implementation"], r["rhs_per_sample"]) for r in rows
-                   if r["implementation"] in ("rk4_40", "batched_exprk4")} == {
-        ("rk4_40", 160), ("batched_exprk4", 40)}
+    steps = {r["implementation"]: r["rhs_per_sample"] for r in rows}
+    assert steps["rk4_40"] == 160 and steps["batched_exprk4"] == 40
+    assert steps["rk4_min"] == 4 * res["rk4_min"]["steps_per_sample"]
     for name in ("scipy_per_sample", "numpy_fixed_step"):
         assert on_disk["baselines"][name]["samples_per_s"] > 0
     for m in ("RK45", "LSODA"):
@@ -96,21 +102,39 @@ def test_numpy_baseline_takes_the_rk4_40_steps(quick):
 
 
 @pytest.mark.slow  # the quick bench end to end: ~40 s of compiles and timed runs
-def test_ratios_are_computed_from_the_rows(quick):
+def test_rk4_accuracy_resolves_the_integrator_error(quick):
+    """The state metric sees the integrator, not a shared floor: classical RK4 is fourth
+    order, so its float64 error at rk4_min's steps s and at 40 steps scale as (40/s)^4
+    (within a factor 8 either way: near the stability limit the order is not yet
+    asymptotic), and the searched count is the fewest that met the contract."""
     res, _ = quick
-    rows, base = res["rollout"], res["baselines"]
-    get = lambda impl, d: next(r for r in rows if (r["implementation"], r["dtype"]) == (
-        impl, d))
-    # quick mode runs batch 4, not 1024: recompute the ratio definitions on batch 4
-    ratios = bench._report.ratios([{**r, "batch": 1024} for r in rows], base)
-    head = ratios["headline_same_dtype_per_core"]
-    best64 = max((r for r in rows if r["dtype"] == "float64"
-                  and r["accuracy_on_timed"] <= 1e-3), key=lambda r: r["samples_per_s"])
-    assert head["best_f64_per_device_vs_scipy_rk45_one_core_1dev_b1024"] == pytest.approx(
-        best64["samples_per_s"] / base["scipy_per_sample"]["RK45"]["samples_per_s"])
-    assert head["rk4_40_f64_per_device_vs_numpy_rk4_40_1dev_b1024"] == pytest.approx(
-        get("rk4_40", "float64")["samples_per_s"]
-        / base["numpy_fixed_step"]["samples_per_s"])
+    by = {r["implementation"]: r for r in res["rollout"] if r["dtype"] == "float64"}
+    s = res["rk4_min"]["steps_per_sample"]
+    e_min, e_40 = by["rk4_min"]["accuracy_on_timed"], by["rk4_40"]["accuracy_on_timed"]
+    assert e_min <= 1e-3
+    if s < 40 and e_40 > 1e-12:  # above the float64 rounding floor
+        assert 1 / 8 < (e_min / e_40) / (40 / s) ** 4 < 8
+    tried = {int(k): v for k, v in res["rk4_min"]["tried"].items()}
+    assert tried[s] <= 1e-3 and all(v > 1e-3 for k, v in tried.items() if k < s)
+    assert s - 1 in tried or s == 1
+
+
+def test_readme_performance_table_quotes_the_committed_bench_file():
+    """The README's performance figures are the committed bench result's, rendered by
+    `readme_table`; the file says on what machine and under what load it ran."""
+    from pathlib import Path
+
+    root = Path(bench.__file__).resolve().parents[3]
+    res = json.loads((root / "docs" / "bench" / "bench.json").read_text())
+    readme = (root / "README.md").read_text()
+    start, end = "<!-- bench-table:start -->", "<!-- bench-table:end -->"
+    assert start in readme and end in readme
+    block = readme.split(start, 1)[1].split(end, 1)[0].strip()
+    assert block == bench._report.readme_table(res).strip()
+    assert res["machine"]["cpu_model"] and res["machine"]["note"]
+    assert len(res["load_average_before"]) == len(res["load_average_after"]) == 3
+    # every row the table quotes carries its accuracy on the timed batch
+    assert all(r["accuracy_on_timed"] is not None for r in res["rollout"])
 
 
 def test_add_parser_registers_bench():
@@ -132,7 +156,7 @@ def test_gpu_bench_script_runs_the_device_curve(tmp_path):
     import subprocess
     from pathlib import Path
 
-    root = Path(bench.__file__).resolve().parents[2]
+    root = Path(bench.__file__).resolve().parents[3]
     out = tmp_path / "gpu.json"
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     proc = subprocess.run([str(root / "experiments" / "gpu_bench.sh"), str(out), "--batches",

@@ -8,8 +8,8 @@ import pytest
 from scipy.integrate import solve_ivp
 
 import mvem_jax as mj
-from fdi.commands._numpy_mvem import rhs as ref_rhs
-from fdi.commands._numpy_mvem import rhs_scalar as ref_rhs_scalar
+from fdi.commands.bench._numpy_mvem import rhs as ref_rhs
+from fdi.commands.bench._numpy_mvem import rhs_scalar as ref_rhs_scalar
 
 P = mj.EngineParams()
 

@@ -96,9 +96,21 @@ def targets(rows, acc, grad) -> dict:
     out["accuracy_contract_1e-3"] = {d: {"worst": acc[d]["worst"],
                                          "met": acc[d]["meets_contract"]}
                                      for d in DTYPES if d in acc}
-    g = grad.get("mvem_closed_loop", {})
-    if "ratio" in g:
-        out["grad_ratio_le_10"] = {"ratio": g["ratio"], "met": bool(g["ratio"] <= 10.0)}
+    for name in ("mvem_closed_loop", "rbf_free_run"):
+        g = grad.get(name, {})
+        if "reverse_ratio" in g:
+            out[f"{name}_reverse_ratio_le_5"] = {"ratio": g["reverse_ratio"],
+                                                 "met": bool(g["reverse_ratio"] <= 5.0)}
+    rmin = pick(rows, "rk4_min", "float32", dev)
+    if best and rmin:
+        fast = pick(rows, "batched_exprk4", "float32", dev)
+        if fast:
+            r = fast["samples_per_s"] / rmin["samples_per_s"]
+            out[f"exprk4_ge_2x_rk4_min_float32_b1024_{dev}dev"] = {
+                "ratio": r, "met": bool(r >= 2.0), "goal_4x_met": bool(r >= 4.0),
+                "rk4_min_steps_per_sample": rmin["steps_per_sample"],
+                "both_meet_contract": bool(fast["accuracy_on_timed"] <= CONTRACT
+                                           and rmin["accuracy_on_timed"] <= CONTRACT)}
     return out
 
 
@@ -109,9 +121,10 @@ def markdown(res) -> str:
              f"before, {res['load_average_after']} after. jax {res['versions']['jax']}, "
              f"diffrax {res['versions']['diffrax']}.", "",
              "## Closed-loop rollout (scenario-samples/s; 0.1-s samples)", "",
-             "`accuracy_on_timed`: worst relative error against the adaptive path on every "
-             f"sample of (up to) {ACCURACY_SUBSET} seeded scenarios of the timed batch, "
-             "faulty ones included (contract: 1e-3).", "",
+             "`accuracy_on_timed`: worst relative error of the seven states against an "
+             "adaptive solve (Tsit5, rtol 1e-10) on every sample of (up to) "
+             f"{ACCURACY_SUBSET} seeded scenarios of the timed batch, wide-open-throttle "
+             "and faulty ones included (contract: 1e-3).", "",
              "| implementation | batch | dtype | devices | steps/sample | samples/s (best) | "
              "median | samples/CPU-s | accuracy_on_timed | lower+compile s | first run s | "
              "run s (best) |",
@@ -159,13 +172,19 @@ def markdown(res) -> str:
                   f"{r['first_call_s']:.2f} |" for r in res["rls"]["rows"]]
     lines += ["", "## Gradient step vs forward rollout", ""]
     for k, v in res["grad_epoch"].items():
-        if "ratio" in v:
-            fm = (f", reverse mode {v['reverse_run_s']:.3f} s (ratio "
-                  f"{v['ratio_reverse_mode']:.1f})" if "reverse_run_s" in v else "")
-            lines.append(f"- {k}: forward {v['forward_run_s']:.3f} s, gradient "
-                         f"({v.get('mode', 'reverse')} mode) "
-                         f"{v['grad_run_s']:.3f} s, ratio {v['ratio']:.1f} ({v['samples']} "
-                         f"samples){fm}")
+        if "reverse_ratio" in v:
+            f, r = v["forward"], v["reverse"]
+            mem = lambda e: "n/a" if e["memory"].get("peak_mib") is None else (
+                f"{e['memory']['peak_mib']:.1f} MiB")
+            lines.append(f"- {k} ({v['parameters']} parameters, {v['samples']} samples): "
+                         f"forward {f['run_s']:.3f} s (compile {f['compile_s']:.1f} s, "
+                         f"{mem(f)}), reverse {r['run_s']:.3f} s (compile "
+                         f"{r['compile_s']:.1f} s, {mem(r)}): reverse_ratio "
+                         f"{v['reverse_ratio']:.1f} (CPU time {v['reverse_ratio_cpu']:.1f})")
+            for name in ("reverse_uncheckpointed", "forward_mode_all_params"):
+                if name in v:
+                    lines.append(f"  - {name}: {v[name]['run_s']:.3f} s, ratio "
+                                 f"{v[name]['ratio']:.1f}, {mem(v[name])}")
         else:
             lines.append(f"- {k}: {v}")
     pm = res["peak_memory"]
@@ -206,3 +225,43 @@ def plot(res, path: Path) -> None:
     ax.legend(fontsize=7, loc="lower right")
     fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
+
+
+def readme_table(res) -> str:
+    """The README's performance table, rendered from a bench result (the committed
+    `docs/bench/bench.json`; `tests/test_bench.py` keeps the README in step with it):
+    every implementation at the largest timed batch on the most devices, samples/s per
+    dtype, steps per sample and `accuracy_on_timed`, then the gradient ratios."""
+    rows = res["rollout"]
+    dev = max(r["devices"] for r in rows)
+    b = 1024 if any(r["batch"] == 1024 for r in rows) else max(r["batch"] for r in rows)
+    sel = [r for r in rows if (r["devices"], r["batch"]) == (dev, b)]
+    impls = list(dict.fromkeys(r["implementation"] for r in sel))
+    g3 = lambda x: "n/a" if x is None else f"{x:.3g}"
+    e2 = lambda x: "n/a" if x is None else f"{x:.1e}"
+    lines = [f"Batch {b} x {sel[0]['samples']} samples, {dev} device(s):", "",
+             "| implementation | steps/sample | float32 samples/s | float64 samples/s | "
+             "accuracy_on_timed f32 / f64 |", "|---|---:|---:|---:|---:|"]
+    for impl in impls:
+        by = {r["dtype"]: r for r in sel if r["implementation"] == impl}
+        any_r = next(iter(by.values()))
+        steps = any_r["steps_per_sample"] or "adaptive"
+        sps = [g3(by[d]["samples_per_s"]) if d in by else "n/a" for d in DTYPES]
+        acc = [e2(by[d]["accuracy_on_timed"]) if d in by else "n/a" for d in DTYPES]
+        lines.append(f"| `{impl}` | {steps} | {sps[0]} | {sps[1]} | {acc[0]} / {acc[1]} |")
+    lines.append("")
+    for name, g in res["grad_epoch"].items():
+        if "reverse_ratio" in g:
+            lines.append(f"- `grad_epoch.{name}.reverse_ratio`: {g['reverse_ratio']:.3g} "
+                         f"({g['parameters']} parameters, {g['samples']} samples; reverse "
+                         f"peak {g3(g['reverse']['memory'].get('peak_mib'))} MiB)")
+        else:
+            lines.append(f"- `grad_epoch.{name}`: not measured in this run")
+    fast = next((r for r in sel if r["implementation"] == "batched_exprk4"
+                 and r["dtype"] == "float32"), None)
+    rmin = next((r for r in sel if r["implementation"] == "rk4_min"
+                 and r["dtype"] == "float32"), None)
+    if fast and rmin:
+        lines.append(f"- `batched_exprk4` / `rk4_min` (float32): "
+                     f"{fast['samples_per_s'] / rmin['samples_per_s']:.3g}")
+    return "\n".join(lines)

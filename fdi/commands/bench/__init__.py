@@ -21,7 +21,7 @@ Measures, in one run on one machine:
   call per 0.1-s sample as users write it (RK45 and LSODA, rtol 1e-6), on a few
   scenarios and extrapolated; a NumPy RK4 vectorised over scenarios with a Python loop
   over time and the rk4_40 row's steps, on a few samples and extrapolated
-  (`fdi/commands/_numpy_mvem.py`, a NumPy transcription of the model).
+  (`fdi/commands/bench/_numpy_mvem.py`, a NumPy transcription of the model).
 - **ratios**: headline ones per core and in one dtype (SciPy float64 on one core against
   our best float64 row meeting the contract, per device; NumPy RK4 against rk4_40 per
   device), the best row against rk4_40 and the plain-Diffrax row, cross-dtype ones last.
@@ -44,17 +44,18 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-from . import _bench_report as _report
-from ._argtypes import SEED, integer
-from ._bench_report import ACCURACY_SUBSET, DEVICES, DTYPES
-from ._bench_rollout import _rollout_subprocess, reference_outputs, rollout_rows
-from ._bench_sections import accuracy, baselines, grad_epoch, rls_timings
-from ._bench_setup import (
+from .._argtypes import SEED, integer
+from . import _report
+from ._accuracy import find_rk4_min, reference_states
+from ._report import ACCURACY_SUBSET, DEVICES, DTYPES
+from ._report import readme_table as readme_table
+from ._rollout import _rollout_subprocess, rollout_rows
+from ._sections import accuracy, baselines, grad_epoch, rls_timings
+from ._setup import (
     BATCHES,
     DIFFRAX_BATCHES,
     DIFFRAX_TOL,
@@ -74,7 +75,8 @@ from ._bench_setup import (
 
 def main(*, quick: bool = False, seed: int = 0, out_dir: str | Path = "results/bench",
          out: str | Path | None = None, batches=None, samples: int | None = None,
-         devices=None, steps_per_second: int | None = None) -> dict:
+         devices=None, steps_per_second: int | None = None,
+         machine_note: str | None = None) -> dict:
     """Run the benchmark suite; write JSON, Markdown and PNG; return the dict.
 
     **Arguments:**
@@ -83,6 +85,8 @@ def main(*, quick: bool = False, seed: int = 0, out_dir: str | Path = "results/b
     - `batches`, `samples`, `devices`: override the rollout grid.
     - `steps_per_second`: RK4 steps per simulated second for every JAX and NumPy run
       (default: the library's `Integrator()` default).
+    - `machine_note`: free text kept as `machine.note` (e.g. whether the machine was
+      shared while it ran).
     """
     jax = _jax_setup()
     load_before = _load()
@@ -113,10 +117,17 @@ def main(*, quick: bool = False, seed: int = 0, out_dir: str | Path = "results/b
     ref_dir = tempfile.TemporaryDirectory(prefix="mvem-bench-ref-")
     print(f"adaptive references ({ACCURACY_SUBSET} scenarios of each batch)", flush=True)
     cfg["references"] = {
-        str(b): str(reference_outputs(b, cfg["samples"], seed,
-                                      Path(ref_dir.name) / f"ref_{b}.npz"))
+        str(b): str(reference_states(b, cfg["samples"], seed,
+                                     Path(ref_dir.name) / f"ref_{b}.npz"))
         for b in sorted(set(cfg["batches"]) | set(cfg["vmap_batches"])
                         | set(cfg["diffrax_batches"]))}
+    # rk4_min: searched on the batch the headline ratios use (1024 if timed, else the
+    # largest), float64 (the integrator's error without float32 rounding)
+    b_min = 1024 if 1024 in cfg["batches"] else max(cfg["batches"])
+    print(f"rk4_min: the fewest RK4 steps per sample meeting {_report.CONTRACT:g} "
+          f"(batch {b_min})", flush=True)
+    rk4_min = find_rk4_min(b_min, cfg["samples"], seed, cfg["references"][str(b_min)])
+    cfg["rk4_min_steps"] = rk4_min["steps_per_sample"]
     sections["references"] = time.perf_counter() - tic
     tic = time.perf_counter()
     for dev in devices:
@@ -124,7 +135,8 @@ def main(*, quick: bool = False, seed: int = 0, out_dir: str | Path = "results/b
         if dev == 1 and jax.device_count() >= 1 and not os.environ.get("MVEM_BENCH_SUBPROC"):
             rows += rollout_rows(cfg["batches"], cfg["dtypes"], cfg["samples"],
                                  cfg["repeats"], 1, seed, cfg["vmap_batches"],
-                                 steps_per_second, cfg["diffrax_batches"], cfg["references"])
+                                 steps_per_second, cfg["diffrax_batches"], cfg["references"],
+                                 cfg["rk4_min_steps"])
         else:
             r, worker_mem[str(dev)] = _rollout_subprocess(cfg, dev)
             rows += r
@@ -148,8 +160,11 @@ def main(*, quick: bool = False, seed: int = 0, out_dir: str | Path = "results/b
     grad = timed("grad_epoch", grad_epoch, grad_cfg[0], seed, jax_run, mvem=grad_cfg[1])
     res = {
         "rollout": rows, "baselines": base, "accuracy": acc,
-        "rls": rls, "grad_epoch": grad, "ratios": _report.ratios(rows, base),
-        "targets": _report.targets(rows, acc, grad), "machine": _machine(), "versions": _versions(),
+        "rls": rls, "grad_epoch": grad, "rk4_min": rk4_min,
+        "ratios": _report.ratios(rows, base),
+        "targets": _report.targets(rows, acc, grad),
+        "machine": {**_machine(), "note": machine_note},
+        "versions": _versions(),
         "peak_memory": {**_peak_memory(), "workers": worker_mem},
         "load_average_before": load_before, "load_average_after": _load(),
         "config": {"quick": quick, "seed": seed, **cfg, "devices": list(devices),
@@ -188,6 +203,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--device", choices=("cpu", "gpu"), default="cpu",
                    help="cpu: the full suite on host devices; gpu: the rollout throughput "
                         "curve on one accelerator at 1e3..1e6 scenarios (--batches to change)")
+    p.add_argument("--machine-note", default=None,
+                   help="text kept in the result as machine.note (e.g. 'shared with other "
+                        "jobs')")
     p.set_defaults(func=cmd_bench)
     return p
 
@@ -195,21 +213,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def cmd_bench(args) -> int:
     split = lambda s: None if s is None else tuple(int(x) for x in s.split(","))
     if getattr(args, "device", "cpu") == "gpu":
-        from . import _bench_gpu
+        from . import _gpu
 
-        _bench_gpu.main(args.out, batches=split(args.batches) or _bench_gpu.GPU_BATCHES,
+        _gpu.main(args.out, batches=split(args.batches) or _gpu.GPU_BATCHES,
                         samples=args.samples or N_SAMPLES, seed=args.seed)
         return 0
     main(quick=args.quick, seed=args.seed, out=args.out, batches=split(args.batches),
          samples=args.samples, devices=split(args.devices),
-         steps_per_second=args.steps_per_second)
+         steps_per_second=args.steps_per_second,
+         machine_note=getattr(args, "machine_note", None))
     return 0
-
-
-
-if __name__ == "__main__":
-    ap = argparse.ArgumentParser(prog="python -m fdi.commands.bench")
-    sub = ap.add_subparsers(dest="command", required=True)
-    add_parser(sub)
-    a = ap.parse_args(["bench", *sys.argv[1:]])
-    sys.exit(a.func(a))

@@ -8,8 +8,8 @@ import time
 
 import numpy as np
 
-from ._bench_report import DTYPES
-from ._bench_setup import DT, N_SAMPLES, _integrator, _jax_setup, _model, _rk4_40, _scenarios, _time
+from ._report import DTYPES
+from ._setup import DT, N_SAMPLES, _integrator, _jax_setup, _model, _rk4_40, _scenarios, _time
 
 # --------------------------------------------------------------------------- baselines
 
@@ -21,7 +21,9 @@ def baselines(n_scipy_scenarios, n_scipy_samples, numpy_batch, numpy_samples, se
     engine, PRBS-excited RAS schedules). Also returns the JAX float64 rollout of those
     scenarios (the accuracy check reuses it)."""
     jax = _jax_setup()
-    from mvem_jax._batched import simulate_closed_loop_batch
+    import mvem_jax as mj
+
+    simulate_closed_loop_batch = mj.simulate_closed_loop_batch
 
     from . import _numpy_mvem as nm
 
@@ -102,7 +104,8 @@ def accuracy(n_scenarios, n_samples, jax_run, steps_per_second=None) -> dict:
     carries `accuracy_on_timed`, on its own timed scenarios, faults included.)"""
     jax = _jax_setup()
     import mvem_jax as mj
-    from mvem_jax._batched import simulate_closed_loop_batch
+
+    simulate_closed_loop_batch = mj.simulate_closed_loop_batch
 
     th, off, _, _ = jax_run
     th, off = th[:n_scenarios, :n_samples], off[:n_scenarios, :n_samples]
@@ -163,80 +166,95 @@ def rls_timings(units, n_samples, repeats, seed) -> dict:
     return {"rows": rows, "function": "fdi.fit_rls (lax.scan, one call per fit)"}
 
 
+def _timed_entry(fn, args, repeats) -> dict:
+    """Compile and run times apart (block_until_ready), CPU time, and memory."""
+    cpu, mem = [], {}
+    low, comp, first, runs, out = _time(fn, args, repeats, cpu, mem)
+    return {"lower_s": low, "compile_s": comp, "first_run_s": first, "run_s": min(runs),
+            "run_median_s": float(np.median(runs)), "cpu_s": min(cpu), "repeats": len(runs),
+            "memory": mem}, out
+
+
+def _ratio_section(what, loss, theta, repeats, extra=()) -> dict:
+    """One forward evaluation of `loss` against its reverse-mode gradient (`jax.grad`)
+    in the same run, plus `extra`: (name, function of theta) rows timed the same way."""
+    jax = _jax_setup()
+    fwd, _ = _timed_entry(loss, (theta,), repeats)
+    rev, g = _timed_entry(jax.grad(loss), (theta,), repeats)
+    out = {"what": what, "parameters": int(theta.size), "forward": fwd, "reverse": rev,
+           "reverse_ratio": rev["run_s"] / fwd["run_s"],
+           "reverse_ratio_cpu": rev["cpu_s"] / fwd["cpu_s"],
+           "target_reverse_ratio_le": 5.0}
+    for name, fn in extra:
+        row, g2 = _timed_entry(fn, (theta,), repeats)
+        row["ratio"] = row["run_s"] / fwd["run_s"]
+        row["max_rel_diff_vs_reverse"] = float(np.max(np.abs(np.asarray(g2) - np.asarray(g)))
+                                               / np.max(np.abs(np.asarray(g))))
+        out[name] = row
+    return out
+
+
 def grad_epoch(repeats, seed, jax_run, mvem=True) -> dict:
-    """One gradient step through a rollout against one forward rollout, on the first
-    scenario of `jax_run` (from `baselines`): the closed-loop MVEM (skipped with
-    `mvem=False`: its gradient compiles in ~20 s) and the NARX free run on that
-    scenario's data."""
+    """Reverse-mode gradients through 2070-sample rollouts against one forward rollout,
+    measured in the same run, on the first scenario of `jax_run` (from `baselines`):
+    the closed-loop MVEM (d mean((AFR - 14.7)^2) / d every `EngineParams` field, through
+    `simulate_closed_loop` with its default checkpointing; skipped with `mvem=False`:
+    its gradient compiles in about a minute) and the free run of the 15-unit RBF model
+    (`fdi.simulation_loss`, d / d every RBF parameter)."""
     jax = _jax_setup()
     import equinox as eqx
     import jax.numpy as jnp
+    from jax.flatten_util import ravel_pytree
 
+    import fdi
     import mvem_jax as mj
 
     P, C = _model(np.float64)
     th, off, tr, _ = jax_run
     th, off = th[0], off[0]
     n_samples = int(th.shape[0])
-
-    def loss(kp):
-        ctrl = mj.Controller(C.table, mj.PIDGains(kp=kp, ti=C.gains.ti, td=C.gains.td))
-        tr = mj.simulate_closed_loop(P, ctrl, th, fuel_offset_kg_s=off, dt=DT)
-        return jnp.mean((tr.y_meas[:, 3] - 14.7) ** 2)
-
-    kp = jnp.asarray(1e-5)
     out = {}
     if not mvem:
-        out["mvem_closed_loop"] = {"skipped": "quick mode (the gradient compiles in ~20 s)"}
+        out["mvem_closed_loop"] = {"skipped": "quick mode (the gradient compiles in ~1 min)"}
     else:
-        out["mvem_closed_loop"] = _mvem_grad(loss, kp, n_samples, repeats)
-    import fdi
+        flat, unravel = ravel_pytree(P)
 
+        def closed_loop(every):
+            def loss(theta):
+                tr = mj.simulate_closed_loop(unravel(theta), C, th, fuel_offset_kg_s=off,
+                                             dt=DT, checkpoint_every=every)
+                return jnp.mean((tr.y_meas[:, 3] - 14.7) ** 2)
+            return loss
+
+        loss = closed_loop("sqrt")
+        out["mvem_closed_loop"] = {
+            **_ratio_section(
+                "d mean((AFR - 14.7)^2) / d EngineParams (every field, raveled) through "
+                "mj.simulate_closed_loop (default integrator, checkpoint_every='sqrt'), "
+                "one scenario", loss, flat, repeats,
+                extra=(("reverse_uncheckpointed", jax.grad(closed_loop(None))),
+                       ("forward_mode_all_params", jax.jacfwd(loss)))),
+            "samples": n_samples}
     u = jnp.stack([tr.throttle_deg[0], tr.fuel_kg_s[0]], axis=1)
     y = tr.y_meas[0]
     if mvem:
         model = fdi.fit_narx_rls(u, y, hidden=15, key=jax.random.key(seed))
     else:  # random centres: no K-means to compile
         model = fdi.init_narx(u, y, hidden=15, key=jax.random.key(seed), centres="random")
-    fwd = eqx.filter_jit(lambda m: fdi.simulation_loss(m, u, y, loss="full"))
-    vg = eqx.filter_jit(eqx.filter_value_and_grad(
-        lambda m: fdi.simulation_loss(m, u, y, loss="full")))
-    res = {}
-    for name, fn in (("forward", fwd), ("grad", vg)):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(model))
-        res[name + "_first_call_s"] = time.perf_counter() - t0
-        runs = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(model))
-            runs.append(time.perf_counter() - t0)
-        res[name + "_run_s"] = min(runs)
-    out["narx_free_run"] = {
-        "what": "value_and_grad of fdi.simulation_loss(loss='full') (one full-batch "
-                "epoch) vs the loss alone, NARX RBF with 15 units", "samples": n_samples,
-        **res, "ratio": res["grad_run_s"] / res["forward_run_s"]}
+    params, static = eqx.partition(model.net, eqx.is_inexact_array)
+    flat, unravel = ravel_pytree(params)
+
+    def free_run(checkpoint):
+        def loss(theta):
+            m = eqx.tree_at(lambda m: m.net, model, eqx.combine(unravel(theta), static))
+            return fdi.simulation_loss(m, u, y, loss="full", checkpoint=checkpoint)
+        return loss
+
+    out["rbf_free_run"] = {
+        **_ratio_section(
+            "d fdi.simulation_loss(loss='full') / d every RBF parameter (centres, widths, "
+            "weights, bias, raveled), 15 units, checkpoint=True (each step "
+            "rematerialised)", free_run(True), flat, repeats,
+            extra=(("reverse_uncheckpointed", jax.grad(free_run(False))),)),
+        "samples": n_samples}
     return out
-
-
-def _mvem_grad(loss, kp, n_samples, repeats) -> dict:
-    """One gradient of a one-parameter loss, in the mode that suits it: forward mode
-    (`jax.jacfwd`: one tangent, no tape), which is what `ratio` reports; reverse mode
-    (`jax.grad`, what a loss over many parameters would take) beside it as
-    `ratio_reverse_mode`. Both give the same number (checked)."""
-    jax = _jax_setup()
-    f_low, f_comp, f_first, f_runs, _ = _time(loss, (kp,), repeats)
-    g_low, g_comp, g_first, g_runs, g = _time(jax.grad(loss), (kp,), repeats)
-    j_low, j_comp, j_first, j_runs, j = _time(jax.jacfwd(loss), (kp,), repeats)
-    return {
-        "what": "d mean((AFR - 14.7)^2) / d K_p through simulate_closed_loop (default "
-                "integrator), one scenario; `ratio`: forward mode (jax.jacfwd, one "
-                "parameter), `ratio_reverse_mode`: jax.grad",
-        "mode": "forward", "samples": n_samples, "forward_run_s": min(f_runs),
-        "grad_run_s": min(j_runs), "ratio": min(j_runs) / min(f_runs),
-        "forward_compile_s": f_low + f_comp, "grad_compile_s": j_low + j_comp,
-        "reverse_run_s": min(g_runs), "ratio_reverse_mode": min(g_runs) / min(f_runs),
-        "reverse_compile_s": g_low + g_comp,
-        "reverse_vs_forward_mode_rel_diff": float(abs(g - j) / abs(j))}
-
-

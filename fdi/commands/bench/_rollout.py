@@ -1,6 +1,6 @@
 """The rollout rows of `mvem-fdi bench`: every implementation timed on the same
 scenarios, each with its accuracy on the timed scenarios; the multi-device rows in a
-fresh process (`python -m fdi.commands._bench_rollout --_worker CFG`)."""
+fresh process (`python -m fdi.commands.bench._rollout --_worker CFG`)."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ._bench_report import ACCURACY_SUBSET
-from ._bench_setup import (
+from ._accuracy import accuracy_on_timed
+from ._setup import (
     DIFFRAX_TOL,
     DT,
     _integrator,
@@ -28,59 +28,17 @@ from ._bench_setup import (
 # --------------------------------------------------------------------------- rollout
 
 
-def _accuracy_subset(b: int, seed: int) -> np.ndarray:
-    """The seeded subset of a timed batch of `b` whose accuracy is measured (all if
-    b <= ACCURACY_SUBSET)."""
-    if b <= ACCURACY_SUBSET:
-        return np.arange(b)
-    return np.sort(np.random.default_rng(seed + 1).choice(b, ACCURACY_SUBSET, replace=False))
-
-
-def reference_outputs(b: int, n_samples: int, seed: int, path: Path) -> Path:
-    """The adaptive reference (`mj.ACCURATE`, float64) on `_accuracy_subset(b, seed)` of
-    the timed batch `_scenarios(b, n_samples, seed)`, saved to `path` (.npz)."""
-    jax = _jax_setup()
-    import mvem_jax as mj
-
-    if path.exists():
-        return path
-    P, C = _model(np.float64)
-    idx = _accuracy_subset(b, seed)
-    th, off, faults = jax.tree.map(lambda x: x[idx], _scenarios(b, n_samples, seed,
-                                                                np.float64))
-    acc = jax.jit(jax.vmap(lambda a, o, f: mj.simulate_closed_loop(
-        P, C, a, fuel_offset_kg_s=o, faults=f, dt=DT, integrator=mj.ACCURATE)))(th, off,
-                                                                                  faults)
-    np.savez(path, idx=idx, y_meas=acc.y_meas, y_true=acc.y_true, fuel_kg_s=acc.fuel_kg_s,
-             afr_instant=acc.afr_instant, ok=acc.ok)
-    return path
-
-
-def _accuracy_on_timed(out, ref_path) -> dict:
-    """Worst relative error of a timed run's outputs against the adaptive reference, on
-    every sample of the reference subset (faulty scenarios included)."""
-    if ref_path is None:
-        return {"accuracy_on_timed": None}
-    ref = np.load(ref_path)
-    idx = ref["idx"]
-    errs = {}
-    for name, got in zip(("y_meas", "y_true", "fuel_kg_s", "afr_instant"), out[:4]):
-        a = np.asarray(got, np.float64)[idx]
-        r = ref[name]
-        errs[name] = float(np.max(np.abs(a - r) / np.maximum(np.abs(r), 1e-300)))
-    worst = max(errs.values())
-    return {"accuracy_on_timed": worst if np.isfinite(worst) else float("inf"),
-            "accuracy_by_output": errs, "accuracy_scenarios": int(idx.size),
-            "accuracy_reference_ok": bool(np.all(ref["ok"]))}
-
-
-def _implementations(vmap_batches, diffrax_batches, steps_per_second):
+def _implementations(vmap_batches, diffrax_batches, steps_per_second, rk4_min_steps=None):
     """(name, kind, integrator, batches or None for all) of every rollout row."""
     import mvem_jax as mj
 
     fast = _integrator(steps_per_second)
     rt, at = DIFFRAX_TOL
+    rk4_min = [] if rk4_min_steps is None else [
+        ("rk4_min", "batched", mj.Integrator(method="rk4", steps_per_second=int(round(
+            rk4_min_steps / DT))), None)]
     return [("batched_exprk4", "batched", fast, None),
+            *rk4_min,
             ("rk4_40", "batched", _rk4_40(), None),
             ("vmap_simulate_closed_loop", "vmap", fast, tuple(vmap_batches)),
             (f"diffrax_tsit5_pid_rtol{rt:g}", "vmap",
@@ -89,14 +47,17 @@ def _implementations(vmap_batches, diffrax_batches, steps_per_second):
 
 def rollout_rows(batches, dtypes, n_samples, repeats, devices: int, seed: int,
                  vmap_batches=(), steps_per_second: int | None = None,
-                 diffrax_batches=(), references=None) -> list[dict]:
+                 diffrax_batches=(), references=None, rk4_min_steps=None) -> list[dict]:
     """Throughput rows on `devices` local devices (must exist in this process).
-    `references`: {batch: .npz path from `reference_outputs`} for `accuracy_on_timed`."""
+    `references`: {batch: .npz path from `reference_states`} for `accuracy_on_timed`;
+    `rk4_min_steps`: the `rk4_min` row's RK4 steps per sample (`find_rk4_min`), or None
+    (no such row)."""
     jax = _jax_setup()
     import jax.numpy as jnp
 
     import mvem_jax as mj
-    from mvem_jax._batched import default_knobs, simulate_closed_loop_batch
+
+    simulate_closed_loop_batch = mj.simulate_closed_loop_batch
 
     if jax.device_count() < devices:
         raise RuntimeError(f"{devices} devices requested, {jax.device_count()} present")
@@ -111,7 +72,7 @@ def rollout_rows(batches, dtypes, n_samples, repeats, devices: int, seed: int,
         dtype = jnp.dtype(dtype_name)
         P, C = _model(dtype)
         for impl, kind, integrator, only in _implementations(vmap_batches, diffrax_batches,
-                                                             steps_per_second):
+                                                             steps_per_second, rk4_min_steps):
             for b in (batches if only is None else only):
                 th, off, faults = _scenarios(b, n_samples, seed, dtype)
                 if kind == "batched":
@@ -159,11 +120,10 @@ def rollout_rows(batches, dtypes, n_samples, repeats, devices: int, seed: int,
                     "lower_s": lower_s, "compile_s": compile_s, "first_run_s": first_s,
                     "run_s": best, "run_median_s": med, "repeats": len(runs),
                     "cpu_s": min(cpu), "samples_per_cpu_s": b * n_samples / min(cpu),
-                    "block_size": default_knobs(integrator)[0] if kind == "batched" else None,
-                    "unroll": default_knobs(integrator)[1] if kind == "batched" else None,
                     "platform": jax.devices()[0].platform,
                     "ok_fraction": float(ok.mean()),
-                    **_accuracy_on_timed(out, references.get(str(b))),
+                    **accuracy_on_timed(integrator, kind, dtype, b, n_samples, seed,
+                                        references.get(str(b))),
                 })
                 acc = rows[-1]["accuracy_on_timed"]
                 print(f"  {impl:28s} {dtype_name} B={b:5d} dev={devices}: "
@@ -182,9 +142,9 @@ def _rollout_subprocess(cfg: dict, devices: int) -> tuple[list[dict], dict]:
     env["XLA_FLAGS"] = " ".join(flags + [f"--xla_force_host_platform_device_count={devices}"])
     env["JAX_PLATFORMS"] = "cpu"  # host devices
     env["MVEM_FDI_CACHE"] = "off"
-    root = str(Path(__file__).resolve().parents[2])  # above the `fdi` package
+    root = str(Path(__file__).resolve().parents[3])  # above the `fdi` package
     env["PYTHONPATH"] = os.pathsep.join([root, env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    cmd = [sys.executable, "-m", "fdi.commands._bench_rollout", "--_worker", json.dumps(
+    cmd = [sys.executable, "-m", "fdi.commands.bench._rollout", "--_worker", json.dumps(
         {**cfg, "devices": devices})]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=root)
     if proc.returncode != 0:
@@ -200,7 +160,7 @@ def _worker(cfg: dict) -> None:
     rows = rollout_rows(cfg["batches"], cfg["dtypes"], cfg["samples"], cfg["repeats"],
                         cfg["devices"], cfg["seed"], cfg.get("vmap_batches", ()),
                         cfg.get("steps_per_second"), cfg.get("diffrax_batches", ()),
-                        cfg.get("references"))
+                        cfg.get("references"), cfg.get("rk4_min_steps"))
     print("BENCH_WORKER_JSON " + json.dumps({"rows": rows, "peak_memory": _peak_memory()}),
           flush=True)
 
@@ -210,4 +170,4 @@ if __name__ == "__main__":
     if len(sys.argv) > 2 and sys.argv[1] == "--_worker":
         _worker(json.loads(sys.argv[2]))
         sys.exit(0)
-    sys.exit("usage: python -m fdi.commands._bench_rollout --_worker CFG_JSON (bench's worker)")
+    sys.exit("usage: python -m fdi.commands.bench._rollout --_worker CFG_JSON (bench's worker)")

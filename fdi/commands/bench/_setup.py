@@ -29,16 +29,28 @@ def _jax_setup():
     return jax
 
 
+WOT_EVERY = 4  # every 4th scenario (index 3, 7, ...) runs a wide-open-throttle schedule
+WOT_RANGE_DEG = (20.0, 90.0)
+
+
 def _scenarios(n_batch: int, n_samples: int, seed: int, dtype):
-    """Seeded sweep-like scenarios: PRBS-excited RAS schedules, one fault each (kind and
-    signed magnitude at random, active from 20 % to 60 % of the run)."""
+    """Seeded sweep-like scenarios: PRBS-excited RAS schedules between 20 and 60 deg,
+    every `WOT_EVERY`-th between 20 and 90 deg (wide open throttle, where the manifold
+    dynamics are fastest); one fault each (kind and signed magnitude at random, active
+    from 20 % to 60 % of the run)."""
     jax = _jax_setup()
     import jax.numpy as jnp
 
     import mvem_jax as mj
 
-    sched = jax.vmap(lambda k: mj.make_schedule("prbs", k, n_samples))(
-        jax.random.split(jax.random.key(seed), n_batch))
+    keys = jax.random.split(jax.random.key(seed), n_batch)
+    part = jax.vmap(lambda k: mj.make_schedule("prbs", k, n_samples))(keys)
+    lo, hi = WOT_RANGE_DEG
+    wot = jax.vmap(lambda k: mj.make_schedule("prbs", k, n_samples, low_deg=lo,
+                                              high_deg=hi))(keys)
+    is_wot = (np.arange(n_batch) % WOT_EVERY) == WOT_EVERY - 1
+    sched = jax.tree.map(lambda a, b: jnp.where(
+        jnp.asarray(is_wot).reshape((-1,) + (1,) * (a.ndim - 1)), b, a), part, wot)
     rng = np.random.default_rng(seed)
     n_kinds = len(mj.FAULT_NAMES)
     kind = rng.integers(0, n_kinds, n_batch)
@@ -94,18 +106,39 @@ def _rk4_40():
 DIFFRAX_TOL = (1e-5, 1e-9)
 
 
-def _time(fn, args, repeats: int, cpu_times: list | None = None):
+def _memory(compiled) -> dict:
+    """XLA's memory analysis of a compiled executable [MiB]: `temp` (the buffers the
+    program allocates while it runs: a reverse pass's stored intermediates), arguments,
+    outputs, and their sum as the program's peak estimate."""
+    try:
+        m = compiled.memory_analysis()
+    except Exception:  # not every backend reports it
+        m = None
+    if m is None:
+        return {"peak_mib": None}
+    mib = lambda x: float(x) / 2**20
+    temp, arg, out = (mib(getattr(m, k, 0)) for k in (
+        "temp_size_in_bytes", "argument_size_in_bytes", "output_size_in_bytes"))
+    return {"temp_mib": temp, "argument_mib": arg, "output_mib": out,
+            "peak_mib": temp + arg + out}
+
+
+def _time(fn, args, repeats: int, cpu_times: list | None = None,
+          memory: dict | None = None):
     """(lower_s, compile_s, first_run_s, [run_s...], outputs) with block_until_ready.
 
     `cpu_times`, if given, receives the process CPU time of each timed run (all
     threads): on a shared machine, scenario-samples per CPU-second is the steadier
-    number; wall time is the one reported as throughput."""
+    number; wall time is the one reported as throughput. `memory`, if given, receives
+    the compiled executable's memory analysis (`_memory`)."""
     jax = _jax_setup()
     t0 = time.perf_counter()
     lowered = jax.jit(fn).lower(*args)
     t1 = time.perf_counter()
     compiled = lowered.compile()
     t2 = time.perf_counter()
+    if memory is not None:
+        memory.update(_memory(compiled))
     out = jax.block_until_ready(compiled(*args))
     t3 = time.perf_counter()
     runs = []

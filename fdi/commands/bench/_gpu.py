@@ -31,12 +31,14 @@ MAX_SCENARIO_SAMPLES = 2.5e8  # float32 y_meas of 2.5e8 scenario-samples: 4 GB
 def curve(batches=GPU_BATCHES, samples: int = 2070, dtypes=("float32",), repeats: int = 3,
           seed: int = 0, max_scenario_samples: float = MAX_SCENARIO_SAMPLES) -> list[dict]:
     """One row per (implementation, dtype, batch) on `jax.devices()[0]`."""
-    from . import _bench_setup as bench
+    from . import _setup as bench
 
     jax = bench._jax_setup()
     import jax.numpy as jnp
 
-    from mvem_jax._batched import simulate_closed_loop_batch
+    import mvem_jax as mj
+
+    simulate_closed_loop_batch = mj.simulate_closed_loop_batch
 
     device = jax.devices()[0]
     rows = []
@@ -81,7 +83,7 @@ def curve(batches=GPU_BATCHES, samples: int = 2070, dtypes=("float32",), repeats
 
 def main(out: str | Path, batches=GPU_BATCHES, samples: int = 2070, seed: int = 0,
          repeats: int = 3) -> dict:
-    from . import _bench_setup as bench
+    from . import _setup as bench
 
     jax = bench._jax_setup()
     t0 = time.perf_counter()
