@@ -15,8 +15,8 @@ user's own can shadow them. Read in pipeline order:
   `_sweep_figures`.
 - `robustness`: the nominal detector against the one adapted online on each engine, over
   fleets of increasing dispersion and plant mismatch (`mvem-fdi robustness`).
-- `bench` (+ `_bench_report`, `_bench_gpu`, `_numpy_mvem`): the benchmark suite
-  (`mvem-fdi bench`).
+- `bench/` (a package: `_setup`, `_rollout`, `_accuracy`, `_sections`, `_report`, `_gpu`,
+  `_numpy_mvem`): the benchmark suite (`mvem-fdi bench`).
 - `_runtime` (the process-wide JAX set-up: float64, compilation cache, host devices) and
   `_argtypes` (checked argument types), shared by the commands.
 
