@@ -1,6 +1,7 @@
-"""The MVEM as a structural model for the Fault Diagnosis Toolbox, and three isolability
-matrices side by side: structural (FDT), from our autodiff fault signatures, and from
-the measured confusion matrix of the detector.
+"""The MVEM as a structural model for the Fault Diagnosis Toolbox, isolability matrices side
+by side (structural from FDT, from our autodiff fault signatures, from the detector's
+measured confusion), and how far apart the fault signatures are: the angle between every
+pair (`angles_deg`), which the 0/1 matrices hide.
 
 Convention of every matrix here (the one `DiagnosisModel.IsolabilityAnalysis` computes):
 `im[i, j] = 1` when fault i (row) can NOT be isolated from fault j (column); the diagonal
@@ -14,49 +15,81 @@ import numpy as np
 
 FAULTS = ("speed_sensor", "pressure_sensor", "temperature_sensor", "afr_sensor",
           "air_leak", "injector")
-_F = ("f_n", "f_p", "f_T", "f_afr", "f_leak", "f_inj")
 
-# unknowns: the seven states, their derivatives, and the algebraic flows
-_STATES = ("p", "T", "n", "m_ff", "lam_s", "m_fd", "lam_d")
-_X = (*_STATES, *(f"d{s}" for s in _STATES), "m_at", "m_ap", "leak", "m_fi", "m_f", "lam")
-_Z = ("alpha", "u_f", "y_n", "y_p", "y_T", "y_afr")
-
-# (equation, variables): the vector field of `mvem_jax._vector_field` (isothermal
-# pressure, lag delays, EGO sensor), the ECU's fuel command u_f known, and the sensors.
+# The readable form of the MVEM's equations (the vector field with its algebraic flows,
+# the sensors), state names as the `mvem_jax.EngineState` fields. The Toolbox's model is
+# not built from these but from the JAX model's Jacobian (`experiments.peers._structure`);
+# `_structure.hand_mismatches` checks these against it.
 EQUATIONS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("m_at = throttle_flow(alpha, p)", ("m_at", "alpha", "p")),
-    ("m_ap = port_flow(p, T, n)", ("m_ap", "p", "T", "n")),
+    ("m_at = throttle_flow(alpha, p)", ("m_at", "alpha", "p_i")),
+    ("m_ap = port_flow(p, T, n)", ("m_ap", "p_i", "T_i", "n")),
     ("leak = f_leak * m_at  (eq. 18)", ("leak", "m_at", "f_leak")),
     ("m_fi = (1 + f_inj) * u_f", ("m_fi", "u_f", "f_inj")),
     ("m_f = (1 - X(alpha)) * m_fi + m_ff", ("m_f", "alpha", "m_fi", "m_ff")),
     ("lam = m_ap / (L_th * m_f)", ("lam", "m_ap", "m_f")),
-    ("dp = R T / V (m_at - m_ap + m_egr - leak)", ("dp", "T", "m_at", "m_ap", "leak")),
+    ("dp = R T / V (m_at - m_ap + m_egr - leak)", ("dp_i", "T_i", "m_at", "m_ap", "leak")),
     ("dT = R T / (p V) (-(k-1) m_ap T + m_at (k T_a - T) + ...)",
-     ("dT", "T", "p", "m_ap", "m_at")),
+     ("dT_i", "T_i", "p_i", "m_ap", "m_at")),
     ("dm_ff = (X(alpha) m_fi - m_ff) / tau_f", ("dm_ff", "alpha", "m_fi", "m_ff")),
-    ("dm_fd = (m_f - m_fd) * rate_d(n)", ("dm_fd", "m_f", "m_fd", "n")),
+    ("dm_fd = (m_f - m_fd) * rate_d(n)", ("dm_f_d", "m_f", "m_f_d", "n")),
     ("dlam_d = (lam - lam_d) * rate_e(n)", ("dlam_d", "lam", "lam_d", "n")),
-    ("dn = (H_u eta(n, p, lam) m_fd - P_loss(n, p)) / (I n)", ("dn", "n", "p", "lam", "m_fd")),
+    ("dn = (H_u eta(n, p, lam) m_fd - P_loss(n, p)) / (I n)",
+     ("dn", "n", "p_i", "lam", "m_f_d")),
     ("dlam_s = (lam_d - lam_s) / tau_ego", ("dlam_s", "lam_d", "lam_s")),
     ("y_n = (1 + f_n) * 1000 n", ("y_n", "n", "f_n")),
-    ("y_p = (1 + f_p) * p", ("y_p", "p", "f_p")),
-    ("y_T = (1 + f_T) * T", ("y_T", "T", "f_T")),
+    ("y_p = (1 + f_p) * p", ("y_p", "p_i", "f_p")),
+    ("y_T = (1 + f_T) * T", ("y_T", "T_i", "f_T")),
     ("y_afr = (1 + f_afr) * L_th * lam_s", ("y_afr", "lam_s", "f_afr")),
 )
 
 
-def model_definition() -> dict:
-    """The FDT `VarStruc` model definition (unknowns x, faults f, knowns z, relations)."""
-    rels = [list(v) for _, v in EQUATIONS] + [[f"d{s}", s, "diff"] for s in _STATES]
-    return {"type": "VarStruc", "x": list(_X), "f": list(_F), "z": list(_Z), "rels": rels}
+_UNKNOWN_FLOWS = ("m_at", "m_ap", "leak", "m_fi", "m_f", "lam")
 
 
-def structural_isolability():
-    """`(im, model)`: FDT's structural single-fault isolability (6, 6) and the model."""
+def model_definition(states) -> dict:
+    """The FDT `VarStruc` model of `EQUATIONS` (unknowns: the states, their derivatives,
+    the algebraic flows; knowns: throttle, fuel command, the four sensors)."""
+    from . import _structure
+
+    rels = [list(v) for _, v in EQUATIONS] + [[f"d{s}", s, "diff"] for s in states]
+    return {"type": "VarStruc", "x": [*states, *(f"d{s}" for s in states), *_UNKNOWN_FLOWS],
+            "f": list(_structure.FAULT_VARS),
+            "z": [*_structure.INPUTS, *_structure.SENSORS], "rels": rels}
+
+
+def structural_isolability(definition: dict, name: str = "Hendricks MVEM"):
+    """`(im, model)`: FDT's structural single-fault isolability (6, 6) of a model
+    definition."""
     import faultdiagnosistoolbox as fdt
 
-    model = fdt.DiagnosisModel(model_definition(), name="Hendricks MVEM")
+    model = fdt.DiagnosisModel(definition, name=name)
     return np.asarray(model.IsolabilityAnalysis(), dtype=int), model
+
+
+def angles_deg(S) -> np.ndarray:
+    """The angle [deg] between every pair of fault signatures, the columns of S (m, 6),
+    in [0, 90]: arccos |cos|, since a fault of unknown size and sign scales its column by
+    any non-zero factor. A zero column gets 0 to every other (it cannot be told apart)."""
+    S = np.asarray(S, float)
+    if S.ndim != 2 or S.shape[1] != len(FAULTS):
+        raise ValueError(f"S must have shape (m, {len(FAULTS)}), got {S.shape}")
+    norm = np.linalg.norm(S, axis=0)
+    zero = norm <= 1e-12 * max(norm.max(), 1e-300)
+    unit = S / np.where(zero, 1.0, norm)
+    c = np.clip(np.abs(unit.T @ unit), 0.0, 1.0)
+    a = np.degrees(np.arccos(c))
+    a[zero, :] = 0.0
+    a[:, zero] = 0.0
+    np.fill_diagonal(a, 0.0)
+    return a
+
+
+def min_angle(a) -> tuple[float, list[str]]:
+    """The smallest off-diagonal angle and its pair of faults."""
+    a = np.asarray(a, float)
+    iu = np.triu_indices(a.shape[0], 1)
+    k = int(np.argmin(a[iu]))
+    return float(a[iu][k]), [FAULTS[iu[0][k]], FAULTS[iu[1][k]]]
 
 
 def signature_isolability(S, *, cos_max: float = 0.99, rel_zero: float = 1e-6):

@@ -1,0 +1,3 @@
+from ._run import cli
+
+cli()
