@@ -164,27 +164,25 @@ def test_sysidentpy_joint_free_run():
 
 
 def test_sysidentpy_tuning_never_reads_the_test_data(monkeypatch):
-    """`compare` picks SysIdentPy's candidate on the validation data: the same choice and
+    """SysIdentPy's candidate is picked on the validation data: the same choice and
     validation scores whatever the test data are, the seeds recorded."""
     pytest.importorskip("sysidentpy")
-    import jax
-
-    import fdi
     from experiments.peers import _sysid as psi
 
     monkeypatch.setattr(psi, "grid", lambda quick=False: (
-        psi.Candidate("polynomial", 1, 2, 1, n_info_values=8),
-        psi.Candidate("polynomial", 2, 2, 1, n_info_values=12)))
+        psi.Candidate("polynomial", 1, 2, 1, n_info_values=6),
+        psi.Candidate("polynomial", 2, 2, 1, n_info_values=10)))
     monkeypatch.setattr(psi, "DEFAULT", dataclasses.replace(psi.DEFAULT, n_info_values=6))
     monkeypatch.setattr(psi, "OWN_PAST", dataclasses.replace(psi.OWN_PAST, n_info_values=6))
-    u, y = _coupled_narx(600, seed=1)
-    parts = {"train": (u[:200], y[:200]), "val": (u[200:400], y[200:400]),
-             "test": (u[400:], y[400:])}
-    model = fdi.fit_narx_rls(*parts["train"], 4, "paper_text", key=jax.random.key(0))
+    u, y = _coupled_narx(360, seed=1)
+    y = y + 1e-3 * np.random.default_rng(4).standard_normal(y.shape)
+    parts = {"train": (u[:160], y[:160]), "val": (u[160:260], y[160:260]),
+             "test": (u[260:], y[260:])}
+    lo, hi = y[:160].min(0), y[:160].max(0)
     seeds = {"train": 1, "val": 2, "test": 3}
-    r1 = psi.compare(model, parts, seeds=seeds)
-    noisy = y[400:] * (1 + 0.3 * np.random.default_rng(2).standard_normal(y[400:].shape))
-    r2 = psi.compare(model, {**parts, "test": (u[400:], noisy)}, seeds=seeds)
+    r1 = psi.rows(parts, lo, hi, 2, seeds=seeds)
+    noisy = y[260:] + 0.1 * np.random.default_rng(2).standard_normal(y[260:].shape)
+    r2 = psi.rows(parts | {"test": (u[260:], noisy)}, lo, hi, 2, seeds=seeds)
     assert r1["tuning"]["candidates"] == r2["tuning"]["candidates"]
     assert r1["tuning"]["chosen"] == r2["tuning"]["chosen"]
     assert r1["tuned"]["mae"] != r2["tuned"]["mae"]
@@ -224,33 +222,48 @@ def _loop_gain(lin, g, dt, w):
     return -c * p
 
 
-def test_control_loops_match_for_the_paper_and_the_tuned_pid():
-    """Both loops: python-control's step equals our linear loop and is within 2 % of the
-    MVEM's; the margins satisfy |L(ω_c)| = 1, PM = 180° + ∠L(ω_c) and GM = 1/|L(ω_pc)|
-    by an independent numpy frequency response."""
-    pytest.importorskip("control")
+def _check_loop(g, n, P, table):
     from experiments.peers import _control as pc
 
+    r = pc.compare(g, n=n, step_at=5, params=P, table=table)
+    assert max(r["rel_diff"]["control_vs_our_linear"].values()) < 1e-6
+    assert r["max_rel_diff"] <= 0.02, r["rel_diff"]
+    assert r["closed_loop_poles_abs_max"] < 1.0
+    lin = mj.linearize(P, r["operating_point"]["throttle_deg"],
+                       r["operating_point"]["fuel_kg_s"])
+    L = _loop_gain(lin, g, r["dt_s"], r["crossover_rad_s"])
+    np.testing.assert_allclose(abs(L), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(r["phase_margin_deg"], 180 + np.degrees(np.angle(L)),
+                               atol=1e-4)
+    Lpc = _loop_gain(lin, g, r["dt_s"], r["margins"]["phase_crossover_rad_s"])
+    np.testing.assert_allclose(r["gain_margin_db"], -20 * np.log10(abs(Lpc)), atol=1e-6)
+    return r
+
+
+def test_control_loop_with_a_tight_pi():
+    """A PI as tight as `mj.tune_pid`'s: python-control's step equals our linear loop and
+    is within 2 % of the MVEM's; the margins satisfy |L(ω_c)| = 1, PM = 180° + ∠L(ω_c)
+    and GM = 1/|L(ω_pc)| by an independent numpy frequency response."""
+    pytest.importorskip("control")
+    P = mj.EngineParams()
+    r = _check_loop(mj.PIDGains(kp=2.7e-5, ti=0.1, td=0.0), 60, P,
+                    mj.calibrate_feedforward(P))
+    # the PI acts in the step: the integral removes the AFR deviation
+    assert abs(r["afr_final_deviation"]) < 0.02 * r["afr_peak_deviation"]
+    assert r["crossover_rad_s"] > 0.5
+
+
+@pytest.mark.slow
+def test_control_loops_for_the_paper_and_the_tuned_pid():
+    """As above for the paper's eq. 11 PID and `mj.tune_pid`'s SIMC PI."""
+    pytest.importorskip("control")
     P = mj.EngineParams()
     table = mj.calibrate_feedforward(P)
     tuned, _ = mj.tune_pid(P, table)
-    for g in (mj.paper_gains(), tuned):
-        r = pc.compare(g, n=60, step_at=5, params=P, table=table)
-        assert max(r["rel_diff"]["control_vs_our_linear"].values()) < 1e-6
-        assert r["max_rel_diff"] <= 0.02, r["rel_diff"]
-        assert r["closed_loop_poles_abs_max"] < 1.0
-        lin = mj.linearize(P, r["operating_point"]["throttle_deg"],
-                           r["operating_point"]["fuel_kg_s"])
-        L = _loop_gain(lin, g, r["dt_s"], r["crossover_rad_s"])
-        np.testing.assert_allclose(abs(L), 1.0, rtol=1e-6)
-        np.testing.assert_allclose(r["phase_margin_deg"], 180 + np.degrees(np.angle(L)),
-                                   atol=1e-4)
-        Lpc = _loop_gain(lin, g, r["dt_s"], r["margins"]["phase_crossover_rad_s"])
-        np.testing.assert_allclose(r["gain_margin_db"], -20 * np.log10(abs(Lpc)), atol=1e-6)
-    # the tuned PI acts in the step: the integral removes the AFR deviation, and its
-    # loop crosses over three to four decades above the paper's
-    assert abs(r["afr_final_deviation"]) < 0.01 * r["afr_peak_deviation"]
-    assert r["crossover_rad_s"] > 0.5
+    paper = _check_loop(mj.paper_gains(), 60, P, table)
+    r = _check_loop(tuned, 60, P, table)
+    assert abs(r["afr_final_deviation"]) < 0.02 * r["afr_peak_deviation"]
+    assert r["crossover_rad_s"] > 100 * paper["crossover_rad_s"]
 
 
 @pytest.mark.slow

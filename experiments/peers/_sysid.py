@@ -187,69 +187,86 @@ def tune(cands, train, val, *, start: int, lo, hi) -> tuple[int, list, list]:
     return best, best_models, records
 
 
-def compare(model, data: dict, *, quick: bool = False, seeds: dict | None = None) -> dict:
+def rows(data: dict, lo, hi, start: int, *, quick: bool = False,
+         seeds: dict | None = None) -> dict:
     """SysIdentPy tuned (on `data["val"]`), at its defaults and with its own past only,
-    against our `model` (an `fdi.NARXModel`) on `data["test"]`.
+    scored on `data["test"]`, which only the chosen candidates see.
 
-    **Arguments:** `data` {"train", "val", "test"}: (u (N, 2), y (N, 4)) in original units
-    (noise-free outputs); `seeds`: the seeds of the three, recorded.
+    **Arguments:** `data` {"train", "val", "test"}: (u (N, 2), y (N, 4)) in original units;
+    `lo`, `hi` (4,): the output scale (eq. 14); `start`: the free runs start from this
+    many measured rows; `seeds`: the seeds of the three, recorded.
 
-    **Returns:** a JSON-ready dict: `tuned.mae`, `default.mae`, `own_past_only.mae`,
-    `ours_mae` (per output, the test seed), `tuning` (the grid with each candidate's
-    validation MAE and the chosen one), `predictions` (test seed, original units).
+    **Returns:** a JSON-ready dict: `tuned`, `default`, `own_past_only` (each `mae` per
+    output on the test data, `setup`, `terms`), `tuning` (the grid with each candidate's
+    validation MAE, the chosen one, the seeds), `test_prediction` (original units).
     """
-    import fdi
-
     for k in ("train", "val", "test"):
         if k not in data:
             raise ValueError(f"data must have 'train', 'val' and 'test', missing {k!r}")
-    lo, hi = np.asarray(model.y_scaler.lo), np.asarray(model.y_scaler.hi)
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     u_lo, u_hi = np.asarray(data["train"][0]).min(0), np.asarray(data["train"][0]).max(0)
-    start = int(model.max_lag)
     scaled = {k: ((np.asarray(u, float) - u_lo) / (u_hi - u_lo),
                   (np.asarray(y, float) - lo) / (hi - lo)) for k, (u, y) in data.items()}
     cands = grid(quick)
     if max(c.max_lag for c in (*cands, DEFAULT, OWN_PAST)) > start:
-        raise ValueError(f"every candidate's lags must be <= the model's max_lag {start}")
+        raise ValueError(f"every candidate's lags must be <= start = {start}")
     best, models, records = tune(cands, scaled["train"], scaled["val"], start=start,
                                  lo=lo, hi=hi)
-    u_te, y_te = data["test"]
+    y_te = np.asarray(data["test"][1], float)
 
     def on_test(c, ms):
         pred = lo + free_run(ms, c, scaled["test"][0], scaled["test"][1][:start]) * (hi - lo)
         return pred, free_run_mae(pred, y_te, lo, hi, start)
 
     pred_t, mae_t = on_test(cands[best], models)
-    rows = {}
+    out = {"tuned": {"mae": mae_t, "setup": dataclasses.asdict(cands[best]),
+                     "label": cands[best].label(), "terms": _terms(models)}}
     for name, c in (("default", DEFAULT), ("own_past_only", OWN_PAST)):
         ms = fit(c, *scaled["train"])
-        _, mae = on_test(c, ms)
-        rows[name] = {"mae": mae, "setup": dataclasses.asdict(c), "label": c.label(),
-                      "terms": _terms(ms)}
+        out[name] = {"mae": on_test(c, ms)[1], "setup": dataclasses.asdict(c),
+                     "label": c.label(), "terms": _terms(ms)}
+    seeds = seeds or {}
+    out["tuning"] = {
+        "seed": seeds.get("val"), "test_seed": seeds.get("test"),
+        "rule": "mean over outputs of the scaled free-run MAE on the validation seed (a "
+                "diverged run scores infinity), as for our model",
+        "tuned": ["basis", "degree", "ylag", "xlag", "n_info_values"],
+        "n_candidates": len(cands), "chosen": best, "candidates": records}
+    out["test_prediction"] = pred_t
+    return out
+
+
+def compare(model, data: dict, *, quick: bool = False, seeds: dict | None = None) -> dict:
+    """`rows` against our `model` (an `fdi.NARXModel`, whose output scale and lags set
+    SysIdentPy's) on `data["test"]`.
+
+    **Returns:** `rows`' dict plus `ours_mae`, `ours_lower_on` (the outputs where ours has
+    the lower MAE, per SysIdentPy row), `setup`, `predictions` (test seed, original
+    units).
+    """
+    import fdi
+
+    lo, hi = np.asarray(model.y_scaler.lo), np.asarray(model.y_scaler.hi)
+    start = int(model.max_lag)
+    r = rows(data, lo, hi, start, quick=quick, seeds=seeds)
+    u_te, y_te = data["test"]
     pred_o = np.asarray(fdi.predict_independent(model, u_te, y_te))
     mae_o = free_run_mae(pred_o, y_te, lo, hi, start)
 
-    def better(theirs):
+    def lower(theirs):
         return [o for o in OUTPUTS if theirs[o] is None or mae_o[o] < theirs[o]]
 
-    seeds = seeds or {}
     return {
         "status": "ok",
-        "tuned": {"mae": mae_t, "setup": dataclasses.asdict(cands[best]),
-                  "label": cands[best].label(), "terms": _terms(models)},
-        **rows,
+        **{k: r[k] for k in ("tuned", "default", "own_past_only")},
         "ours_mae": mae_o,
-        "ours_lower_on": {"tuned": better(mae_t), "default": better(rows["default"]["mae"]),
-                          "own_past_only": better(rows["own_past_only"]["mae"])},
-        "tuning": {"seed": seeds.get("val"), "test_seed": seeds.get("test"),
-                   "rule": "mean over outputs of the scaled free-run MAE on the validation "
-                           "seed (a diverged run scores infinity), as for our model",
-                   "tuned": ["basis", "degree", "ylag", "xlag", "n_info_values"],
-                   "n_candidates": len(cands), "chosen": best, "candidates": records},
+        "ours_lower_on": {k: lower(r[k]["mae"]) for k in ("tuned", "default",
+                                                           "own_past_only")},
+        "tuning": r["tuning"],
         "setup": {"selection": "FROLS, AIC", "structure": "one MISO NARX per output; "
                   "exogenous 'outputs': the other three outputs' past as inputs, free run "
                   "joint (every model fed the others' predictions)",
                   "scaling": "training min/max (eq. 14)", "free_run_from": start,
-                  "seeds": seeds},
-        "predictions": {"ours": pred_o, "sysidentpy": pred_t},
+                  "seeds": seeds or {}},
+        "predictions": {"ours": pred_o, "sysidentpy": r["test_prediction"]},
     }
