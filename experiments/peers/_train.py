@@ -1,5 +1,5 @@
 """The one place where the study gets its trained detector: the `reproduce` pipeline's
-training (`fdi.commands.reproduce.train`), reduced to what the comparisons read."""
+training (`fdi.train_detector`), reduced to what the comparisons read."""
 
 from __future__ import annotations
 
@@ -41,11 +41,10 @@ class Trained:
 def train(quick: bool, seed: int, n_test: int) -> Trained:
     """Train the `reproduce` pipeline's detector (its quick configuration if `quick`) with
     `n_test` Table 4 sequences in the batch."""
-    from fdi.commands.reproduce import Config
-    from fdi.commands.reproduce import train as _train
+    import fdi
 
-    cfg = Config.quick() if quick else Config()
-    tr = _train(cfg, seed, None, n_test)
+    cfg = fdi.TrainConfig.quick() if quick else fdi.TrainConfig()
+    tr = fdi.train_detector(cfg, seed, n_test=n_test)
     info = tr.model_info
     return Trained(
         detector=tr.detector, model=tr.model, params=tr.params, table=tr.table,
