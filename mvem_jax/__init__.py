@@ -48,6 +48,12 @@ from ._measurement import OUTPUT_UNITS as OUTPUT_UNITS
 from ._measurement import measure as measure
 from ._measurement import true_outputs as true_outputs
 from ._sensors import SensorOptions as SensorOptions
+from ._plant_physics import PlantPhysics as PlantPhysics
+from ._plant import PLANT_NAMES as PLANT_NAMES
+from ._plant import PLANT_PRESETS as PLANT_PRESETS
+from ._plant import Plant as Plant
+from ._plant import make_plant as make_plant
+from ._plant import stack_plants as stack_plants
 from ._steady import SteadyState as SteadyState
 from ._steady import steady_state as steady_state
 from ._linearize import LinearModel as LinearModel
@@ -89,6 +95,7 @@ from ._io import read_dataset as read_dataset
 from ._io import read_inputs_csv as read_inputs_csv
 from ._io import write_dataset as write_dataset
 from ._io import write_json as write_json
+from ._engine_log import mismatched_engine_log as mismatched_engine_log
 
 
 

@@ -54,6 +54,8 @@ from ._jacobian import STIFF_FIELDS, stiff_diagonal, stiff_rows
 from ._measurement import measure, true_outputs
 from ._params import PARAM_NAMES, EngineParams
 from ._pid import pid_init, pid_update
+from ._plant import Plant, cast_plant, check_plant, plant_chain, plant_flags, plant_options
+from ._plant_sensors import chain_read, chain_start, drift_draws, noise_draws
 from ._sensors import SensorOptions, check_sensors, lag_coefficients, lag_init, lag_step, quantise
 from ._state import EngineState, Inputs, ModelOptions
 from ._steady import steady_state
@@ -98,6 +100,7 @@ def simulate_closed_loop_batch(
     unroll: int | None = None,
     mesh: jax.sharding.Mesh | None = None,
     sensors: SensorOptions | None = None,
+    plant: Plant | None = None,
 ) -> Trajectory:
     """A batch of closed-loop scenarios in one structure-of-arrays rollout.
 
@@ -129,6 +132,10 @@ def simulate_closed_loop_batch(
     - `sensors`: the plant's sensor lags and quantisation, `SensorOptions` with fields
       (4,) (shared) or (B, 4) (per scenario), or `None` (ideal sensors), as in
       `simulate_closed_loop`.
+    - `plant`: a `Plant` for the whole batch (fields of their default shape), a batch of
+      plants (fields with a leading (B,) axis, `stack_plants`: mixed variants), or `None`
+      (the model), as in `simulate_closed_loop`. Per-scenario engines (a dispersion) are
+      `params`.
 
     **Returns:** a `Trajectory` whose fields have a leading batch axis (B, N, ...), as
     `vmap(simulate_closed_loop)` gives; `ok` (B,) flags failed or non-finite scenarios.
@@ -176,6 +183,10 @@ def simulate_closed_loop_batch(
                          f"shape {jnp.shape(key)}")
     per = per_scenario_fields(params, batch)
     sensors, sensors_per = check_sensors(sensors, batch)
+    plant, plant_per = check_plant(plant, batch, keyed=key is not None)
+    flags = None
+    if plant is not None:
+        flags, plant = plant_flags(plant, dt), cast_plant(plant, dtype)
     n_dev = 1 if mesh is None else mesh.devices.size
     per_dev = math.ceil(batch / n_dev)
     block = min(block_size, per_dev)
@@ -183,7 +194,8 @@ def simulate_closed_loop_batch(
     return _rollout(params, controller, jnp.asarray(throttle_deg, dtype),
                     jnp.asarray(fuel_offset_kg_s, dtype), dt, jnp.asarray(t0, dtype), faults,
                     start, options, integrator, jnp.asarray(noise, dtype), key,
-                    record, block, padded, unroll, mesh, per, sensors, sensors_per)
+                    record, block, padded, unroll, mesh, per, sensors, sensors_per,
+                    plant, plant_per, flags)
 
 
 # --------------------------------------------------------------------- the kernel
@@ -219,7 +231,8 @@ def _pad_rows(x, rows: int):
 
 @eqx.filter_jit
 def _rollout(params, controller, throttle, offset, dt, t0, faults, start, options, integrator,
-             noise, keys, record, block, padded, unroll, mesh, per, sensors, sensors_per):
+             noise, keys, record, block, padded, unroll, mesh, per, sensors, sensors_per,
+             plant, plant_per, flags):
     batch, n = throttle.shape
     pad = lambda x: _pad_rows(x, padded)
     throttle_p, offset_p, faults_p = pad(throttle), pad(offset), jax.tree.map(pad, faults)
@@ -231,29 +244,37 @@ def _rollout(params, controller, throttle, offset, dt, t0, faults, start, option
                                   [name in per for name in PARAM_NAMES])
         params_s, params = eqx.partition(params, spec)
         params_s = jax.tree.map(pad, params_s)
+    # A plant (`_plant`) travels like the parameters: shared, or per scenario (`plant_s`).
+    plant_s = jax.tree.map(pad, plant) if plant_per else None
+    plant = None if plant_per else plant
     init = _initial_state(params, params_s, controller, throttle_p[:, 0], offset_p[:, 0],
-                          faults_p, t0, start, options)
+                          faults_p, t0, start, options, plant, plant_s, flags)
     sensors_s = jax.tree.map(pad, sensors) if sensors_per else None
     sensors = None if sensors_per else sensors
     scen = (throttle_p, offset_p, faults_p, None if keys is None else pad(keys), *init,
-            params_s, sensors_s)
-    shared = (params, controller, t0, noise, sensors)
+            params_s, sensors_s, plant_s)
+    shared = (params, controller, t0, noise, sensors, plant)
 
     def per_device(shared, scen):
-        params, controller, t0, noise, sensors = shared
+        params, controller, t0, noise, sensors, plant = shared
         # Checks on this device's share of the scenarios (errors raised inside jit).
         scen = (check_throttle(scen[0]), scen[1], check_faults(scen[2]), *scen[3:])
         n_blocks = scen[0].shape[0] // block
         to_blocks = lambda x: x.reshape((n_blocks, block) + x.shape[1:])
 
         def one_block(s):
-            *s, p_s, sens_s = s
+            *s, p_s, sens_s, plant_b = s
             # A block's per-scenario fields as rows: (b,) and (b, k) -> (k, b).
             rows = lambda tree: jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), tree)
             p = params if p_s is None else eqx.combine(rows(p_s), params)
             sens = sensors if sens_s is None else rows(sens_s)
-            return _rollout_block(p, controller, *s, dt, t0, options, integrator, noise,
-                                  record, unroll, sens)
+            pl = plant if plant_b is None else rows(plant_b)
+            opts, chain = options, None
+            if pl is not None:
+                opts = plant_options(pl, flags, options)
+                chain = plant_chain(pl, flags, sens, dt, column=True)
+            return _rollout_block(p, controller, *s, dt, t0, opts, integrator, noise,
+                                  record, unroll, sens, chain)
 
         out = jax.lax.map(one_block, jax.tree.map(to_blocks, scen))
         return jax.tree.map(lambda x: x.reshape((n_blocks * block,) + x.shape[2:]), out)
@@ -272,18 +293,22 @@ def _rollout(params, controller, throttle, offset, dt, t0, faults, start, option
 
 
 def _initial_state(params, params_s, controller, throttle0, offset0, faults, t0, start,
-                   options):
+                   options, plant=None, plant_s=None, flags=None):
     """Per scenario: the first fuel command, the initial state (B, 7) and its success.
-    `params_s`: the per-scenario parameter fields (leading axis B) or None.
+    `params_s`: the per-scenario parameter fields (leading axis B) or None; `plant`
+    (shared) or `plant_s` (per scenario): the plant, or None.
 
     Computed before `shard_map`: lineax's structure check inside the Newton solve does
     not accept the per-device shapes there."""
     fuel0 = jnp.maximum(controller.table(throttle0) + offset0, 0.0)
     rtol, atol = _STEADY_TOL.get(np.dtype(throttle0.dtype), _STEADY_TOL_DEFAULT)
-    ss = jax.vmap(lambda p_s, a, u, f: steady_state(
+    if plant is not None:
+        options = plant_options(plant, flags, options)
+    opts = lambda pl: options if pl is None else plant_options(pl, flags, options)
+    ss = jax.vmap(lambda p_s, pl, a, u, f: steady_state(
         params if p_s is None else eqx.combine(p_s, params), a, u, active=f,
-        options=options, rtol=rtol, atol=atol, throw=False))(
-        params_s, throttle0, fuel0, faults.active(t0))
+        options=opts(pl), rtol=rtol, atol=atol, throw=False))(
+        params_s, plant_s, throttle0, fuel0, faults.active(t0))
     y0 = ss.state
     if start == "empty_film":
         y0 = eqx.tree_at(lambda s: s.m_ff, y0, jnp.zeros_like(y0.m_ff))
@@ -291,9 +316,11 @@ def _initial_state(params, params_s, controller, throttle0, offset0, faults, t0,
 
 
 def _rollout_block(params, controller, throttle, offset, faults, keys, fuel0, y0, ok0, dt,
-                   t0, options, integrator, noise, record, unroll, sensors) -> Trajectory:
+                   t0, options, integrator, noise, record, unroll, sensors,
+                   chain=None) -> Trajectory:
     """The closed loop of one block of b scenarios, state (7, b), time-major inside.
-    `sensors`: None, or `SensorOptions` with fields (4,) (shared) or (4, b)."""
+    `sensors`: None, or `SensorOptions` with fields (4,) (shared) or (4, b); `chain`: a
+    plant's `SensorChain` in the block's layout (it then holds `sensors`), or None."""
     b, n = throttle.shape
     dtype = throttle.dtype
     times = t0 + dt * jnp.arange(n, dtype=dtype)
@@ -310,7 +337,14 @@ def _rollout_block(params, controller, throttle, offset, faults, keys, fuel0, y0
 
     u0 = Inputs(throttle_t[0], fuel0)
     lag0 = None
-    if sensors is not None:
+    if chain is not None:  # a plant's sensors (`_plant_sensors`)
+        lag0 = chain_start(chain, true_outputs(params, _unstack(y0.T), u0,
+                                               faults.active(t0).T, options), dtype)
+        noise_c = noise[:, None] if noise.ndim == 1 else noise
+
+        def draws(fn, k):
+            return jax.vmap(lambda kk: fn(kk, k, dtype), out_axes=1)(keys)
+    elif sensors is not None:
         col = lambda x: x[:, None] if x.ndim == 1 else x  # (4,) -> (4, 1) against (4, b)
         coef = tuple(col(c) for c in lag_coefficients(sensors.lag_s, dt, dtype))
         resolution = col(jnp.asarray(sensors.resolution, dtype))
@@ -323,12 +357,16 @@ def _rollout_block(params, controller, throttle, offset, faults, keys, fuel0, y0
         state = _unstack(y)
         active = faults.active(t).T  # (6, b): fault kind first, as the sub-models index it
         y_true = true_outputs(params, state, u_prev, active, options)  # (4, b)
-        if sensors is None:
+        if chain is not None:
+            eps = None if keys is None else draws(noise_draws, k)
+            eta = draws(drift_draws, k) if keys is not None and chain.walk else None
+            y_meas, lag = chain_read(chain, lag, y_true, active, noise_c, eps, eta, k)
+        elif sensors is None:
             y_meas = measured(y_true, active, k)
         else:  # lag, fault gain and noise, quantisation (`_sensors`)
             y_lag, lag = lag_step(coef, lag, y_true)
             y_meas = quantise(measured(y_lag, active, k), resolution)
-        afr_inst = flows(params, state, u_prev, active).afr
+        afr_inst = flows(params, state, u_prev, active, options).afr
         base = controller.table(a) + off
         fuel, pid_next, terms = pid_update(controller.gains, pid, y_meas[3], base, dt)
         if not controller.feedback:

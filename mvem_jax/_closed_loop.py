@@ -18,6 +18,7 @@ from ._feedforward import FeedForwardTable, calibrate_feedforward
 from ._integrate import Integrator
 from ._params import EngineParams
 from ._pid import PIDGains, paper_gains, pid_init, pid_update
+from ._plant import Plant, apply_plant, check_plant
 from ._sensors import SensorOptions, check_sensors
 from ._simulate import advance, check_trace_lengths, observe, sensor_lag_start
 from ._state import EngineState, Inputs, ModelOptions
@@ -69,6 +70,7 @@ def simulate_closed_loop(
     noise=0.0,
     key=None,
     sensors: SensorOptions | None = None,
+    plant: Plant | None = None,
 ) -> Trajectory:
     """One closed-loop scenario.
 
@@ -88,6 +90,11 @@ def simulate_closed_loop(
     - `sensors`: `SensorOptions`, the plant's sensor lags and quantisation (fields (4,)),
       or `None` (ideal sensors, the default). The ECU's PID and `y_meas` see the
       lagged, quantised readings; `y_true` stays the plant's outputs.
+    - `plant`: a `Plant` (`make_plant`), the engine's departures from the model (a
+      fuel-film map, the adiabatic manifold, a slower EGO sensor, coloured noise,
+      drift), or `None` (the model itself; `make_plant("nominal")` is the same, bit for
+      bit). The plant's dispersion is not drawn here: pass its engine as `params`
+      (`Plant.sample_engine`).
 
     **Returns:** a `Trajectory` with `controller` = `PIDTerms` per sample. `jit`-, `vmap`-
     (over schedules, faults, keys, parameters, gains) and `grad`-able; `ok` flags a
@@ -96,6 +103,7 @@ def simulate_closed_loop(
     throttle_deg, fuel_offset_kg_s = _check_arguments(params, controller, throttle_deg,
                                                       fuel_offset_kg_s, faults, noise, key)
     sensors, _ = check_sensors(sensors)
+    plant, _ = check_plant(plant, keyed=key is not None)
     dt = check_dt(dt)
     if start not in STARTS:
         raise ValueError(f"start={start!r} is not one of {STARTS}")
@@ -104,6 +112,7 @@ def simulate_closed_loop(
     n = check_trace_lengths(throttle_deg=throttle_deg, fuel_offset_kg_s=fuel_offset_kg_s)
     throttle_deg = check_throttle(throttle_deg)
     dtype = jnp.result_type(params.p_a, throttle_deg)
+    options, sensors = apply_plant(plant, options, sensors, dt, dtype)
     faults = no_faults(dtype) if faults is None else faults
     if is_traced(faults):
         faults = check_faults(faults)

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 
 from . import _submodels as sm
 from ._faults import LEAK
+from ._plant_physics import film_time, pressure_rate
 from ._state import EngineState
 
 _TINY = 1e-12  # the guard of `_submodels.throttle_beta2`
@@ -64,10 +65,10 @@ def jacobian_diagonal(t, y: EngineState, args) -> EngineState:
     c_ap = params.V_d / (120.0 * R) * y.n  # ṁ_ap = c_ap·(s_i·p_i + y_i)/T_i
     dm_ap = c_ap * params.s_i / y.T_i
     leak = active[LEAK]
-    if options.pressure_form == "isothermal":
-        d_p = r_v * y.T_i * (dm_at * (1.0 - leak) - dm_ap)
-    else:
-        d_p = kappa * r_v * (dm_at * (T_a - leak * y.T_i) - dm_ap * y.T_i)
+    physics = options.physics
+    d_p = pressure_rate(options, physics,
+                        lambda: r_v * y.T_i * (dm_at * (1.0 - leak) - dm_ap),
+                        lambda: kappa * r_v * (dm_at * (T_a - leak * y.T_i) - dm_ap * y.T_i))
     # Ṫ = r_v/p·[−(κ−1)·A·T + ṁ_at(κT_a T − T²) + ṁ_egr(κT_egr T − T²)], A = ṁ_ap·T_i
     a_ap = c_ap * (params.s_i * y.p_i + params.y_i)
     d_T = r_v / y.p_i * (
@@ -75,7 +76,10 @@ def jacobian_diagonal(t, y: EngineState, args) -> EngineState:
         + m_at * (kappa * T_a - 2.0 * y.T_i)
         + params.m_egr * (kappa * params.T_egr - 2.0 * y.T_i))
     zero = jnp.zeros_like(y.n)
-    d_ff = zero - 1.0 / sm.film_time_constant(params)
+    if physics is None:
+        d_ff = zero - 1.0 / sm.film_time_constant(params)
+    else:  # ṁ_ff enters only (X·ṁ_fi − ṁ_ff)/τ_f(p_i, n)
+        d_ff = zero - 1.0 / film_time(params, physics, y.p_i, y.n)
     d_s = zero - 1.0 / params.tau_ego
     if options.delay_mode == "lag":
         d_fd = -sm.injection_torque_rate(params, y.n)

@@ -28,7 +28,7 @@ def true_outputs(params: EngineParams, y: EngineState, inputs: Inputs, active,
     if options.afr_output == "ego":
         afr = params.L_th * y.lam_s
     else:
-        afr = flows(params, y, inputs, active).afr
+        afr = flows(params, y, inputs, active, options).afr
     return jnp.stack([1000.0 * y.n, y.p_i, y.T_i, afr])
 
 

@@ -11,6 +11,8 @@ from ._faults import FaultSet, check_faults, no_faults
 from ._integrate import Integrator, integrate_sample
 from ._measurement import measure, true_outputs
 from ._params import EngineParams
+from ._plant import Plant, apply_plant, check_plant
+from ._plant_sensors import SensorChain, chain_read, chain_start, drift_draws, noise_draws
 from ._sensors import SensorOptions, check_sensors, lag_coefficients, lag_init, lag_step, quantise
 from ._state import EngineState, Inputs, ModelOptions
 from ._steady import steady_state
@@ -38,26 +40,35 @@ def observe(params, options, noise, key, y, t, k, faults, u_prev, sensors=None,
     inputs held just before t_k (`u_prev`), so nothing measured at t_k already sees the
     input that the controller is about to compute from it. With `sensors` (a
     `SensorOptions`), `lag` is `(coefficients, memory)` of the sensor lags (`_sensors`)
-    and comes back advanced by one sample; without, it is returned as given."""
+    and comes back advanced by one sample; without, it is returned as given. With a
+    plant's `SensorChain` as `sensors`, `lag` is the chain's state (`_plant_sensors`)."""
     active = faults.active(t)
     y_true = true_outputs(params, y, u_prev, active, options)
     k_noise = None if key is None else jax.random.fold_in(key, k)
-    if sensors is None:
+    if isinstance(sensors, SensorChain):
+        dtype = y_true.dtype
+        eps = None if key is None else noise_draws(key, k, dtype)
+        eta = drift_draws(key, k, dtype) if key is not None and sensors.walk else None
+        y_meas, lag = chain_read(sensors, lag, y_true, active, jnp.asarray(noise, dtype), eps,
+                                 eta, k)
+    elif sensors is None:
         y_meas = measure(y_true, active, noise, k_noise)
     else:
         coef, memory = lag
         y_lag, memory = lag_step(coef, memory, y_true)
         y_meas = quantise(measure(y_lag, active, noise, k_noise), sensors.resolution)
         lag = (coef, memory)
-    afr_inst = flows(params, y, u_prev, active).afr
+    afr_inst = flows(params, y, u_prev, active, options).afr
     return active, y_true, y_meas, afr_inst, lag
 
 
 def sensor_lag_start(sensors, params, options, dt, y0, u0, active0, dtype):
     """`(coefficients, memory)` of the sensor lags at the first sample (at rest at the
-    first true output), or None without `sensors`."""
+    first true output), or None without `sensors`; a plant's `SensorChain`: its state."""
     if sensors is None:
         return None
+    if isinstance(sensors, SensorChain):
+        return chain_start(sensors, true_outputs(params, y0, u0, active0, options), dtype)
     coef = lag_coefficients(sensors.lag_s, dt, dtype)
     return coef, lag_init(true_outputs(params, y0, u0, active0, options))
 
@@ -82,6 +93,7 @@ def simulate(
     noise=0.0,
     key=None,
     sensors: SensorOptions | None = None,
+    plant: Plant | None = None,
 ) -> Trajectory:
     """Open-loop simulation of one input trace.
 
@@ -99,9 +111,11 @@ def simulate(
       both are given).
     - `sensors`: `SensorOptions` (first-order lags and quantisation of the measured
       outputs, `y_meas`; `y_true` stays the plant's) or `None` (ideal sensors).
+    - `plant`: a `Plant` (`make_plant`), the engine's departures from the model, or
+      `None` (the model; as `simulate_closed_loop`).
 
     **Returns:** a `Trajectory`. Works under `jit` and `vmap` (over traces, parameters,
-    faults); `ok` reports solver failures instead of raising.
+    faults, plants); `ok` reports solver failures instead of raising.
     """
     dt = check_dt(dt)
     check_trace_lengths(throttle_deg=throttle_deg, fuel_kg_s=fuel_kg_s)
@@ -109,7 +123,9 @@ def simulate(
     fuel_kg_s = check_fuel(fuel_kg_s)
     check_noise_key(noise, key)
     sensors, _ = check_sensors(sensors)
+    plant, _ = check_plant(plant, keyed=key is not None)
     dtype = jnp.result_type(params.p_a, throttle_deg)
+    options, sensors = apply_plant(plant, options, sensors, dt, dtype)
     faults = no_faults(dtype) if faults is None else faults
     if is_traced(faults):
         faults = check_faults(faults)

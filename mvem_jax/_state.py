@@ -6,6 +6,8 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ._plant_physics import PlantPhysics
+
 PRESSURE_FORMS = ("isothermal", "adiabatic")
 DELAY_MODES = ("lag", "none")
 AFR_OUTPUTS = ("ego", "instant")
@@ -59,11 +61,15 @@ class ModelOptions(eqx.Module):
     - `afr_output`: the AFR the sensors (and so the PID and the detector) report:
       `"ego"` (default, L_th·λ_s through the EGO-sensor model) or `"instant"`
       (ṁ_ap/ṁ_f).
+    - `physics`: `None` (default: the model's equations) or a `PlantPhysics`, the
+      departures of a plant that is not the model (a fuel-film map, a per-scenario
+      pressure form), data rather than static; built by `mvem_jax.Plant`.
     """
 
     pressure_form: str = eqx.field(default="isothermal", static=True)
     delay_mode: str = eqx.field(default="lag", static=True)
     afr_output: str = eqx.field(default="ego", static=True)
+    physics: PlantPhysics | None = None
 
     def __check_init__(self):
         for name, value, allowed in (
@@ -73,3 +79,6 @@ class ModelOptions(eqx.Module):
         ):
             if value not in allowed:
                 raise ValueError(f"{name}={value!r} is not one of {allowed}")
+        if self.physics is not None and not isinstance(self.physics, PlantPhysics):
+            raise TypeError(f"physics must be a PlantPhysics or None, got "
+                            f"{type(self.physics).__name__}")

@@ -16,6 +16,7 @@ import optimistix as optx
 from ._checks import check_fuel, check_range, check_throttle, is_traced
 from ._faults import INJECTOR, N_FAULTS
 from ._params import EngineParams
+from ._plant_physics import film_fraction
 from ._state import EngineState, Inputs, ModelOptions
 from ._submodels import port_flow
 from ._vector_field import flows, vector_field
@@ -26,12 +27,13 @@ _GUESS_N = np.array([1.2, 2.2, 3.75, 4.28, 4.46, 4.52, 4.55])
 _GUESS_P = np.array([0.2, 0.41, 0.73, 0.89, 0.96, 0.985, 1.0])
 
 
-def _equilibrium_state(params, p_i, T_i, n, inputs, active) -> EngineState:
+def _equilibrium_state(params, p_i, T_i, n, inputs, active, options=None) -> EngineState:
     """Fill in the fast states at their equilibrium for given (p_i, T_i, n)."""
     m_fi = (1.0 + active[INJECTOR]) * inputs.fuel_kg_s
-    x = params.x_film[0] + params.x_film[1] * inputs.throttle_deg
+    physics = None if options is None else options.physics
+    x = film_fraction(params, physics, inputs.throttle_deg, p_i, n)
     y0 = EngineState(p_i, T_i, n, x * m_fi, jnp.ones_like(p_i), m_fi, jnp.ones_like(p_i))
-    lam = flows(params, y0, inputs, active).lam
+    lam = flows(params, y0, inputs, active, options).lam
     return EngineState(p_i, T_i, n, x * m_fi, lam, m_fi, lam)
 
 
@@ -115,7 +117,8 @@ def _steady_core(params, throttle_deg, fuel_kg_s, afr, active, options, rtol, at
             # ṁ_f = ṁ_fi(actual) at steady state; command = actual/(1 + f_inj).
             fuel = port_flow(params, p_i, T_i, n) / afr / (1.0 + active[INJECTOR])
         inputs = Inputs(throttle_deg, fuel)
-        return _equilibrium_state(params, p_i, T_i, n, inputs, active), inputs
+        return _equilibrium_state(params, p_i, T_i, n, inputs, active,
+                                  options), inputs
 
     def residual(z, _):
         y, inputs = state_of(z)

@@ -14,7 +14,8 @@ import jax.numpy as jnp
 from . import _submodels as sm
 from ._faults import INJECTOR, LEAK
 from ._params import EngineParams
-from ._state import EngineState, Inputs
+from ._plant_physics import film_fraction, film_time, pressure_rate
+from ._state import EngineState, Inputs, ModelOptions
 
 
 class Flows(NamedTuple):
@@ -30,13 +31,18 @@ class Flows(NamedTuple):
     afr: jnp.ndarray  # instantaneous AFR = ṁ_ap/ṁ_f [-]
 
 
-def flows(params: EngineParams, y: EngineState, inputs: Inputs, active) -> Flows:
-    """Evaluate the algebraic sub-models at state `y` with held `inputs`."""
+def flows(params: EngineParams, y: EngineState, inputs: Inputs, active,
+          options: ModelOptions | None = None) -> Flows:
+    """Evaluate the algebraic sub-models at state `y` with held `inputs`; `options`
+    matters only with a plant's `physics` (its film fraction)."""
     m_at = sm.throttle_flow(params, inputs.throttle_deg, y.p_i)
     m_ap = sm.port_flow(params, y.p_i, y.T_i, y.n)
     leak = active[LEAK] * m_at  # eq. 18: Δl = f·ṁ_at
     m_fi = (1.0 + active[INJECTOR]) * inputs.fuel_kg_s  # injector fault: (1+f)·command
-    x = sm.film_fraction(params, inputs.throttle_deg)
+    if options is None or options.physics is None:
+        x = sm.film_fraction(params, inputs.throttle_deg)
+    else:
+        x = film_fraction(params, options.physics, inputs.throttle_deg, y.p_i, y.n)
     m_f = (1.0 - x) * m_fi + y.m_ff  # eqs. 5–6
     m_f_safe = jnp.maximum(m_f, 1e-12)
     afr = m_ap / m_f_safe
@@ -56,19 +62,20 @@ def vector_field(t, y: EngineState, args) -> EngineState:
     """
     del t
     params, inputs, active, options = args
-    f = flows(params, y, inputs, active)
+    f = flows(params, y, inputs, active, options)
+    physics = options.physics
     R, V, kappa, T_a = params.R, params.V_i, params.kappa, params.T_a
     # Divisions by parameters as products with scalar reciprocals (see
     # `_submodels.throttle_beta2`): only divisions by states remain vector divisions.
     r_v = R / V
 
     # Manifold pressure [bar/s] (3.2): the throttle fills, the ports and the leak empty.
-    if options.pressure_form == "isothermal":
-        dp = r_v * y.T_i * (f.m_at - f.m_ap + params.m_egr - f.leak)
-    else:  # adiabatic (Hendricks 2000)
-        dp = kappa * r_v * (
-            f.m_at * T_a - f.m_ap * y.T_i + params.m_egr * params.T_egr - f.leak * y.T_i
-        )
+    # A plant's `physics` may choose the form per scenario (`pressure_rate`).
+    dp = pressure_rate(
+        options, physics,
+        lambda: r_v * y.T_i * (f.m_at - f.m_ap + params.m_egr - f.leak),
+        lambda: kappa * r_v * (  # adiabatic (Hendricks 2000)
+            f.m_at * T_a - f.m_ap * y.T_i + params.m_egr * params.T_egr - f.leak * y.T_i))
     # Manifold temperature [K/s] (3.2, seed eq. 2); the leak is not in it (literal eq. 18).
     dT = r_v * y.T_i / y.p_i * (
         -f.m_ap * (kappa - 1.0) * y.T_i
@@ -76,7 +83,10 @@ def vector_field(t, y: EngineState, args) -> EngineState:
         + params.m_egr * (kappa * params.T_egr - y.T_i)
     )
     # Fuel film [kg/s²] (3.4, seed eq. 4).
-    dm_ff = (f.x * f.m_fi - y.m_ff) * (1.0 / sm.film_time_constant(params))
+    if physics is None:
+        dm_ff = (f.x * f.m_fi - y.m_ff) * (1.0 / sm.film_time_constant(params))
+    else:  # the plant's film law (`_plant_physics`)
+        dm_ff = (f.x * f.m_fi - y.m_ff) / film_time(params, physics, y.p_i, y.n)
 
     # Transport delays: first-order lags with the delay as time constant, or none.
     if options.delay_mode == "lag":

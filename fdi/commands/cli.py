@@ -13,6 +13,7 @@ from ._argtypes import SEED, integer, real
 
 MAX_SAMPLES = 10_000_000
 DEFAULT_SAMPLES = 2070  # the paper's training record: 207 s at 0.1 s
+PLANT_ENGINE_TAG = 0x656E67  # simulate --plant: the engine's key, fold_in(key(seed), tag)
 
 FAULT_SPEC = re.compile(r"^(?P<name>[a-z_]+):(?P<mag>[-+]?[0-9.eE+-]+)"
                         r"(@(?P<start>[0-9.eE+-]+)-(?P<end>[0-9.eE+-]+|inf))?$")
@@ -86,6 +87,7 @@ def cmd_simulate(args) -> int:
     _x64()
     import jax
     import jax.numpy as jnp
+    import numpy as np
 
     import mvem_jax as mj
     from mvem_jax import _schedules
@@ -94,6 +96,7 @@ def cmd_simulate(args) -> int:
     _check_out(out)
     if args.inputs and args.samples is not None:
         raise ValueError("--samples: not used with --inputs (the trace sets the length)")
+    plant = mj.make_plant(args.plant)  # a ValueError names an unknown preset
     params = mj.EngineParams()
     spec = dict(parse_fault(f) for f in args.fault or [])
     try:
@@ -102,25 +105,31 @@ def cmd_simulate(args) -> int:
         raise ValueError(f"--fault: {e}") from None
     key = jax.random.key(args.seed)
     k_sched, k_noise = jax.random.split(key)
-    noise_key = k_noise if args.noise > 0 else None
+    noise_key = k_noise if args.noise > 0 or np.any(np.asarray(plant.drift_rw)) else None
+    # the plant's engine (its dispersion) from a key of its own: schedule and noise stay
+    engine = plant.sample_engine(jax.random.fold_in(key, PLANT_ENGINE_TAG), params) \
+        if plant.dispersion else params
     meta = {"version": mj.__version__, "command": args.argv, "seed": args.seed,
             "dt": args.dt, "noise": args.noise, "faults": _fault_json(spec),
-            "start": args.start, "gains": args.gains, "x64": True}
+            "start": args.start, "gains": args.gains, "x64": True,
+            "plant": {"presets": args.plant.split(","), "fields": plant.describe(),
+                      "engine": {k: np.asarray(getattr(engine, k)).tolist()
+                                 for k, _ in plant.dispersion}}}
     if args.inputs:
         trace = mj.read_inputs_csv(args.inputs)
         dt = trace["dt"]
         meta.update(inputs=str(args.inputs), dt=dt)
         if trace["fuel_kg_s"] is not None:
             meta["loop"] = "open"
-            traj = mj.simulate(params, trace["throttle_deg"], trace["fuel_kg_s"], dt=dt,
+            traj = mj.simulate(engine, trace["throttle_deg"], trace["fuel_kg_s"], dt=dt,
                                t0=float(trace["time_s"][0]), faults=faults, noise=args.noise,
-                               key=noise_key)
+                               key=noise_key, plant=plant)
         else:
             meta["loop"] = "closed"
             traj = mj.simulate_closed_loop(
-                params, _controller(mj, params, args.gains), trace["throttle_deg"], dt=dt,
+                engine, _controller(mj, params, args.gains), trace["throttle_deg"], dt=dt,
                 t0=float(trace["time_s"][0]), faults=faults, start=args.start,
-                noise=args.noise, key=noise_key)
+                noise=args.noise, key=noise_key, plant=plant)
     else:
         n = args.samples
         if n is None and args.schedule != "staircase":
@@ -130,9 +139,9 @@ def cmd_simulate(args) -> int:
                     schedule_defaults={"prbs_amplitude_kg_s":
                                        _schedules.DEFAULT_PRBS_AMPLITUDE_KG_S})
         traj = mj.simulate_closed_loop(
-            params, _controller(mj, params, args.gains), sched.throttle_deg,
+            engine, _controller(mj, params, args.gains), sched.throttle_deg,
             fuel_offset_kg_s=sched.fuel_offset_kg_s, dt=args.dt, faults=faults,
-            start=args.start, noise=args.noise, key=noise_key)
+            start=args.start, noise=args.noise, key=noise_key, plant=plant)
     if not bool(traj.ok):
         raise RuntimeError("the simulation failed (solver failure or non-finite values)")
     path = mj.write_dataset(out, traj, meta)
@@ -173,7 +182,16 @@ Output columns, in order:
 
 The side-car JSON holds the package version, the command line, seed, dt, noise,
 faults ({name: [magnitude, onset_s, end_s]}, end_s null for a permanent fault), the
-start, the gains, the loop (closed/open) and the schedule and its length.
+start, the gains, the loop (closed/open), the schedule and its length, and the plant
+(its presets, its fields and the dispersed parameters of its engine).
+
+--plant runs an engine that is not the model (mvem_jax.make_plant), presets combined
+with commas: nominal (the model), fuel_film_map (Hendricks' fuel-film law on pressure
+and speed), slow_ego (a slower EGO sensor: lag and transport delay), coloured_noise
+(AR(1) sensor noise; give --noise), drift (slow sensor drift), adiabatic (the adiabatic
+manifold), dispersion (an engine drawn a few percent off the model, from --seed), and
+mismatched (dispersion, fuel_film_map, slow_ego and coloured_noise together). The ECU
+stays the model's.
 """
 
 COMMON_HELP = {  # for subcommands registered by other modules, where they give none
@@ -284,6 +302,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "with an empty fuel film")
     s.add_argument("--inputs", help="CSV with time_s,throttle_deg[,fuel_kg_s] to replay "
                    "(equally spaced; its dt replaces --dt)")
+    s.add_argument("--plant", default="nominal", metavar="NAME[,NAME...]",
+                   help="the engine's departures from the model, presets combined with "
+                        "commas: nominal, fuel_film_map, slow_ego, coloured_noise, drift, "
+                        "adiabatic, dispersion, mismatched (see above)")
     s.add_argument("--out", required=True, help="FILE.csv or FILE.npz")
     s.set_defaults(func=cmd_simulate)
 
