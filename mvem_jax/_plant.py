@@ -275,7 +275,7 @@ def plant_flags(plant: Plant, dt: float) -> PlantFlags:
     """The static flags of `plant` at the sample period `dt` [s]."""
     if is_traced(plant):
         return PlantFlags(True, "mixed", True, True, True, True,
-                          int(np.floor(MAX_EGO_DELAY_S / dt + 1e-6)) + 2)
+                          int(np.floor(MAX_EGO_DELAY_S / dt + 1e-6)) + 3)
     any_ = lambda name: bool(np.any(np.asarray(getattr(plant, name)) != 0))
     adi = np.asarray(plant.adiabatic)
     adiabatic = "all" if np.all(adi) else ("mixed" if np.any(adi) else "off")
@@ -284,7 +284,7 @@ def plant_flags(plant: Plant, dt: float) -> PlantFlags:
                       ego=any_("ego_lag_s") or any_("ego_delay_s"),
                       coloured=any_("noise_ar"),
                       drift=any_("drift_rate") or any_("drift_rw"), walk=any_("drift_rw"),
-                      taps=int(np.floor(delay / dt + 1e-6)) + 2)
+                      taps=int(np.floor(delay / dt + 1e-6)) + 3)
 
 
 def plant_options(plant: Plant, flags: PlantFlags, options: ModelOptions) -> ModelOptions:

@@ -7,10 +7,9 @@ built in this order:
 
 1. the `SensorOptions` lags, if any (`_sensors`);
 2. the sensor fault's gain × (1 + f), as in `measure`;
-3. **slower EGO sensor** on the AFR only: a first-order lag τ ż = y − z, discretised
-   ramp-invariantly as the `SensorOptions` lags are (`lag_coefficients`), then a transport
-   delay of d seconds: the lag's output d earlier, linearly interpolated between samples
-   (exact for a signal linear between samples, the same assumption as the lag's). The
+3. **slower EGO sensor** on the AFR only: a transport delay of d seconds and a
+   first-order lag τ ż = u(t − d) − z, integrated exactly for a reading linear between
+   samples (the `SensorOptions` lags' assumption, `ego_filter_start`), at any d. The
    fault gain comes before this step: a faulty sensing element is read through the
    sensor's own dynamics;
 4. **coloured noise**: × (1 + noise·e_k) with e_k a unit-variance AR(1) per output,
@@ -43,7 +42,7 @@ class SensorChain(eqx.Module):
 
     **Fields:** `sensors` (`SensorOptions` or None); `ego_lag_s` [s], `ego_delay_s` [s]
     (scalars or (b,)); `noise_ar` [-], `drift_rate` [1/s], `drift_rw` [1/√s] ((4,) or
-    (4, b)). Static: `dt` [s], `taps` (length of the delay line, ≥ 2), and which steps
+    (4, b)). Static: `dt` [s], `taps` (length of the delay line, ≥ 3), and which steps
     run (`ego`, `coloured`, `drift`, `walk`).
     """
 
@@ -61,33 +60,51 @@ class SensorChain(eqx.Module):
     walk: bool = eqx.field(static=True)
 
 
-def delay_weights(delay_s, dt: float, taps: int, dtype):
-    """(taps, ...) weights w_j of the delayed value Σ_j w_j·h_{k−j} for a delay of
-    `delay_s` [s] at the sample period `dt`: (1 − f) at j = m and f at j = m + 1, with
-    D = delay/dt = m + f (linear interpolation); w_0 = 1 for no delay."""
-    d = jnp.asarray(delay_s, dtype) * (1.0 / dt)
-    d = jnp.round(d * 1e6) * 1e-6  # 0.3/0.1 is 2.9999999999999996 samples: 3
-    m = jnp.floor(d)
-    f = d - m
-    j = jnp.arange(taps, dtype=dtype).reshape((taps,) + (1,) * jnp.ndim(d))
-    return jnp.where(j == m, 1.0 - f, 0.0) + jnp.where(j == m + 1, f, 0.0)
+def _segment(tau, h):
+    """(a, b_prev, b_now) of the first-order lag τ ż = v − z over a stretch of length
+    h [s] on which v is linear: z1 = a·z0 + b_prev·v0 + b_now·v1 (identity for h = 0,
+    z1 = v1 for τ = 0)."""
+    on = (tau > 0) & (h > 0)
+    r = jnp.where(on, h / jnp.where(on, tau, 1.0), 1.0)
+    a = jnp.where(on, jnp.exp(-r), jnp.where(h > 0, 0.0, 1.0))
+    c = jnp.where(on, (1.0 - a) / r, jnp.where(h > 0, 0.0, 1.0))
+    return a, c - a, 1.0 - c
 
 
 def ego_filter_start(chain: SensorChain, afr0, dtype):
-    """The EGO filter's constants and memory at rest at the first reading `afr0`."""
-    coef = lag_coefficients(chain.ego_lag_s, chain.dt, dtype)
-    weights = delay_weights(chain.ego_delay_s, chain.dt, chain.taps, dtype)
+    """The EGO filter's constants and memory at rest at the first reading `afr0`.
+
+    With the delay D = d/dt = m + f samples (0 ≤ f < 1), the delayed input v(t) =
+    u(t − d) is linear between the instants t_k + f·dt, so each sample [t_{k−1}, t_k]
+    is two linear stretches, of f·dt and (1 − f)·dt, each integrated exactly
+    (`_segment`): exact for an input linear between samples at any delay. The memory
+    is the lag's output and the delay line of the inputs u_k, u_{k−1}, ...; the
+    constants are the two stretches' coefficients and one-hot picks of the line."""
+    tau = jnp.asarray(chain.ego_lag_s, dtype)
+    d = jnp.asarray(chain.ego_delay_s, dtype) * (1.0 / chain.dt)
+    d = jnp.round(d * 1e6) * 1e-6  # 0.3/0.1 is 2.9999999999999996 samples: 3
+    m = jnp.floor(d)
+    f = d - m
+    j = jnp.arange(chain.taps, dtype=dtype).reshape((chain.taps,) + (1,) * jnp.ndim(d))
+    pick = lambda i: jnp.where(j == m + i, 1.0, 0.0)  # line[m + i]
+    w_now = (1.0 - f) * pick(0) + f * pick(1)  # v(t_k)
+    w_mid = pick(1)  # v at t_{k-1} + f·dt: u_{k-1-m}
+    w_prev = (1.0 - f) * pick(1) + f * pick(2)  # v(t_{k-1})
+    consts = (_segment(tau, f * chain.dt), _segment(tau, (1.0 - f) * chain.dt),
+              (w_prev, w_mid, w_now))
     line = jnp.broadcast_to(afr0, (chain.taps,) + jnp.shape(afr0))
-    return (coef, weights), (afr0, afr0, line)
+    return consts, (afr0, line)
 
 
 def ego_filter_step(consts, memory, afr):
     """One sample of the EGO lag and delay: `(reading, memory)`."""
-    coef, weights = consts
-    z_prev, y_prev, line = memory
-    z, _ = lag_step(coef, (z_prev, y_prev), afr)
-    line = jnp.concatenate([z[None], line[:-1]], axis=0)
-    return jnp.sum(weights * line, axis=0), (z, afr, line)
+    (a1, p1, n1), (a2, p2, n2), (w_prev, w_mid, w_now) = consts
+    z_prev, line = memory
+    line = jnp.concatenate([afr[None], line[:-1]], axis=0)
+    v_prev, v_mid, v_now = (jnp.sum(w * line, axis=0) for w in (w_prev, w_mid, w_now))
+    z_mid = a1 * z_prev + p1 * v_prev + n1 * v_mid
+    z = a2 * z_mid + p2 * v_mid + n2 * v_now
+    return z, (z, line)
 
 
 def ar1_step(phi, e_prev, eps, first):

@@ -86,7 +86,7 @@ def vector_field(t, y: EngineState, args) -> EngineState:
     if physics is None:
         dm_ff = (f.x * f.m_fi - y.m_ff) * (1.0 / sm.film_time_constant(params))
     else:  # the plant's film law (`_plant_physics`)
-        dm_ff = (f.x * f.m_fi - y.m_ff) / film_time(params, physics, y.p_i, y.n)
+        dm_ff = (f.x * f.m_fi - y.m_ff) * (1.0 / film_time(params, physics, y.p_i, y.n))
 
     # Transport delays: first-order lags with the delay as time constant, or none.
     if options.delay_mode == "lag":
