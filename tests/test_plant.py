@@ -11,8 +11,14 @@ import scipy.signal
 
 import mvem_jax as mj
 from mvem_jax._jacobian import jacobian_diagonal
-from mvem_jax._plant import (HENDRICKS_FILM_TAU, HENDRICKS_FILM_X, apply_plant, check_plant,
-                             plant_chain, plant_flags)
+from mvem_jax._plant import (
+    HENDRICKS_FILM_TAU,
+    HENDRICKS_FILM_X,
+    apply_plant,
+    check_plant,
+    plant_chain,
+    plant_flags,
+)
 from mvem_jax._plant_physics import film_fraction, film_map_coefficients, film_time
 from mvem_jax._plant_sensors import chain_read, chain_start, drift_draws, noise_draws
 
