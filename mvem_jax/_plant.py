@@ -8,7 +8,7 @@ dispersion of a fleet (`sample_fleet`, drawn by `Plant.sample_engines`). `make_p
 builds one from named presets (`PLANT_PRESETS`), which combine: `"fuel_film_map,slow_ego"`.
 
 `plant=None` and the all-off `Plant()` (the preset `"nominal"`) run the simulators'
-code of before, bit for bit; a concrete plant switches on only the steps it uses (a
+model code unchanged, bit for bit; a concrete plant switches on only the steps it uses (a
 traced one, under `jit` or `vmap`, runs them all, the unused ones the identity to
 rounding).
 """
@@ -24,11 +24,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import is_traced
+from ._checks import check_throttle, is_traced
 from ._params import PARAM_NAMES, EngineParams
-from ._plant_physics import PlantPhysics
+from ._plant_physics import (
+    DEFAULT_ANCHOR_DEG,
+    HENDRICKS_TAU,
+    HENDRICKS_X,
+    PlantPhysics,
+    hendricks_tau,
+)
 from ._plant_sensors import SensorChain
 from ._state import ModelOptions
+from ._steady import steady_state
 
 MAX_EGO_DELAY_S = 2.0
 """The longest EGO transport delay a `Plant` may have [s] (it sizes the delay line)."""
@@ -38,6 +45,25 @@ MAX_EGO_DELAY_S = 2.0
 HENDRICKS_FILM_X = (0.7747630537285258, -0.277, -0.055)
 HENDRICKS_FILM_TAU = (2.842339790677897, -0.672, 1.68, 0.825, -0.12632621291901763,
                       0.31581553229754405, 1.1790446539108312)
+
+
+def film_map_coefficients(params: EngineParams | None = None,
+                          anchor_deg: float = DEFAULT_ANCHOR_DEG):
+    """`(film_x, film_tau)` of the anchored Hendricks map (module docstring): at the
+    model's steady state (AFR 14.7) at throttle `anchor_deg` [deg] the map gives the
+    model's X(α0) and τ_f (`film_tau` relative: 1 there). Python floats (concrete
+    `params`, default the nominal engine)."""
+    params = EngineParams() if params is None else params
+    check_throttle(anchor_deg, "anchor_deg")
+    ss = steady_state(params, anchor_deg, afr=14.7)
+    p0, n0 = float(ss.state.p_i), float(ss.state.n)
+    x0 = float(params.x_film[0] + params.x_film[1] * anchor_deg)
+    film_x = (x0 - HENDRICKS_X[1] * p0 - HENDRICKS_X[2] * n0, HENDRICKS_X[1], HENDRICKS_X[2])
+    s = 1.0 / float(hendricks_tau(p0, n0))
+    a, b, c, d, e, f, g = HENDRICKS_TAU
+    film_tau = (s * a, b, c, d, s * e, s * f, s * g)
+    return tuple(float(v) for v in film_x), film_tau
+
 
 _VEC4 = (4,)
 # field -> (default shape, (lo, hi, lo_open, hi_open), unit)

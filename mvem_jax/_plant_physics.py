@@ -16,10 +16,11 @@ public engine-lab model, `hirth3203/mvem.py`):
 The map used here keeps those slopes and is *anchored* at the model's operating point
 (p0, n0) at a throttle angle α0: X_map = X_H − X_H(p0, n0) + X(α0) and
 τ_map = τ_f·τ_H/τ_H(p0, n0), so at the nominal point the map equals the model's film
-(`film_map_coefficients`). τ_map scales with the engine's own τ_f, so a fleet whose τ_f
-is dispersed keeps its dispersion under the map. With `film_weight` w the plant's film is
-X = X_model + w·(X_map − X_model), τ = τ_f + w·(τ_map − τ_f) (0: the model, 1: the map),
-X clipped to [0, 0.9] and τ to [0.05, 1.5] s as in the quoted source.
+(`film_map_coefficients` in `mvem_jax._plant`). τ_map scales with the engine's own τ_f,
+so a fleet whose τ_f is dispersed keeps its dispersion under the map. With
+`film_weight` w the plant's film is X = X_model + w·(X_map − X_model),
+τ = τ_f + w·(τ_map − τ_f) (0: the model, 1: the map), X clipped to [0, 0.9] and τ to
+[0.05, 1.5] s as in the quoted source.
 """
 
 from __future__ import annotations
@@ -96,29 +97,6 @@ def hendricks_tau(p_i, n):
     """Hendricks' film time constant τ_H(p_i [bar], n [krpm]) [s] (unanchored)."""
     a, b, c, d, e, f, g = HENDRICKS_TAU
     return a * (b * n + c) * (p_i - d) ** 2 + (e * n + f) + g
-
-
-def film_map_coefficients(params: EngineParams | None = None,
-                          anchor_deg: float = DEFAULT_ANCHOR_DEG):
-    """`(film_x, film_tau)` of the anchored Hendricks map (module docstring): at the
-    model's steady state (AFR 14.7) at throttle `anchor_deg` [deg] the map gives the
-    model's X(α0) and τ_f (`film_tau` relative: 1 there). Python floats (concrete
-    `params`, default the nominal engine)."""
-    import numpy as np
-
-    from ._checks import check_throttle
-    from ._steady import steady_state
-
-    params = EngineParams() if params is None else params
-    check_throttle(anchor_deg, "anchor_deg")
-    ss = steady_state(params, anchor_deg, afr=14.7)
-    p0, n0 = float(ss.state.p_i), float(ss.state.n)
-    x0 = float(params.x_film[0] + params.x_film[1] * anchor_deg)
-    film_x = (x0 - HENDRICKS_X[1] * p0 - HENDRICKS_X[2] * n0, HENDRICKS_X[1], HENDRICKS_X[2])
-    s = 1.0 / float(hendricks_tau(p0, n0))
-    a, b, c, d, e, f, g = HENDRICKS_TAU
-    film_tau = (s * a, b, c, d, s * e, s * f, s * g)
-    return tuple(float(v) for v in np.asarray(film_x)), film_tau
 
 
 def pressure_rate(options, physics: PlantPhysics | None, isothermal, adiabatic):

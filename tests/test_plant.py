@@ -16,10 +16,11 @@ from mvem_jax._plant import (
     HENDRICKS_FILM_X,
     apply_plant,
     check_plant,
+    film_map_coefficients,
     plant_chain,
     plant_flags,
 )
-from mvem_jax._plant_physics import film_fraction, film_map_coefficients, film_time
+from mvem_jax._plant_physics import film_fraction, film_time
 from mvem_jax._plant_sensors import chain_read, chain_start, drift_draws, noise_draws
 
 P = mj.EngineParams()
