@@ -18,6 +18,7 @@ from ._feedforward import FeedForwardTable, calibrate_feedforward
 from ._integrate import FIXED_STEP_METHODS, Integrator, fixed_steps
 from ._params import EngineParams
 from ._pid import PIDGains, paper_gains, pid_init, pid_update
+from ._plant import Plant, apply_plant, check_plant
 from ._sensors import SensorOptions, check_sensors
 from ._simulate import advance, check_trace_lengths, observe, sensor_lag_start
 from ._state import EngineState, Inputs, ModelOptions
@@ -71,6 +72,7 @@ def simulate_closed_loop(
     key=None,
     sensors: SensorOptions | None = None,
     checkpoint_every: int | str | None = CHECKPOINT_AUTO,
+    plant: Plant | None = None,
 ) -> Trajectory:
     """One closed-loop scenario.
 
@@ -95,6 +97,11 @@ def simulate_closed_loop(
       (`mvem_jax.checkpointed_scan`): an int >= 1, `"sqrt"` (default: ceil(√N), memory
       O(√N) instead of O(N)) or `None` (a plain scan: every sample's intermediates
       kept). Values, forward mode and `vmap` do not depend on it.
+    - `plant`: a `Plant` (`make_plant`), the engine's departures from the model (a
+      fuel-film map, the adiabatic manifold, a slower EGO sensor, coloured noise,
+      drift), or `None` (the model itself; `make_plant("nominal")` is the same, bit for
+      bit). The plant's dispersion is not drawn here: pass its engine as `params`
+      (`Plant.sample_engine`).
 
     **Returns:** a `Trajectory` with `controller` = `PIDTerms` per sample. `jit`-, `vmap`-
     (over schedules, faults, keys, parameters, gains) and `grad`-able; `ok` flags a
@@ -103,6 +110,7 @@ def simulate_closed_loop(
     throttle_deg, fuel_offset_kg_s = _check_arguments(params, controller, throttle_deg,
                                                       fuel_offset_kg_s, faults, noise, key)
     sensors, _ = check_sensors(sensors)
+    plant, _ = check_plant(plant, keyed=key is not None)
     dt = check_dt(dt)
     if start not in STARTS:
         raise ValueError(f"start={start!r} is not one of {STARTS}")
@@ -111,6 +119,7 @@ def simulate_closed_loop(
     n = check_trace_lengths(throttle_deg=throttle_deg, fuel_offset_kg_s=fuel_offset_kg_s)
     throttle_deg = check_throttle(throttle_deg)
     dtype = jnp.result_type(params.p_a, throttle_deg)
+    options, sensors = apply_plant(plant, options, sensors, dt, dtype)
     faults = no_faults(dtype) if faults is None else faults
     if is_traced(faults):
         faults = check_faults(faults)
