@@ -65,6 +65,10 @@ from ._detection._isolation import PAPER_ISOLATION_THRESHOLD as PAPER_ISOLATION_
 from ._detection._isolation import Isolation as Isolation
 from ._detection._isolation import isolate as isolate
 from ._detection._isolation import decision_from_filtered as decision_from_filtered
+from ._detection._rejection import UNKNOWN as UNKNOWN
+from ._detection._rejection import class_fit as class_fit
+from ._detection._rejection import rejection_threshold as rejection_threshold
+from ._detection._rejection import reject_unknown as reject_unknown
 from ._scoring._masks import grace_mask as grace_mask
 from ._scoring._masks import scored_mask as scored_mask
 from ._scoring._metrics import DetectionCounts as DetectionCounts
@@ -93,6 +97,7 @@ from ._scoring._summary import summarise_scenario as summarise_scenario
 from ._scoring._robustness import fault_free_far as fault_free_far
 from ._scoring._robustness import robustness_block as robustness_block
 from ._scoring._robustness import pooled_isolation as pooled_isolation
+from ._scoring._out_of_range import score_out_of_range as score_out_of_range
 from ._diagnosis._adapt import Adaptation as Adaptation
 from ._diagnosis._adapt import AdaptState as AdaptState
 from ._diagnosis._adapt import AdaptiveDiagnosis as AdaptiveDiagnosis
@@ -148,6 +153,8 @@ from ._training._config import TrainConfig as TrainConfig
 from ._training._config import StageLog as StageLog
 from ._training._config import data_roles as data_roles
 from ._training._plans import scenario_plans as scenario_plans
+from ._training._plans import OUT_OF_RANGE as OUT_OF_RANGE
+from ._training._plans import out_of_range_faults as out_of_range_faults
 from ._training._model import free_run_mae as free_run_mae
 from ._training._train import TrainedDetector as TrainedDetector
 from ._training._train import train_detector as train_detector

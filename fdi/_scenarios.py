@@ -59,7 +59,10 @@ def single_fault(name: str | None, onset_sample: int, dt: float = 0.1,
 
 
 def stack_faults(faults: Sequence[mj.FaultSet]) -> mj.FaultSet:
-    """A batch (leading axis) of fault sets (stacked on the host: one transfer per field)."""
+    """A batch (leading axis) of fault sets (stacked on the host: one transfer per field);
+    when one carries the intermittent/offset/stuck fields, every one does (`filled`)."""
+    if any(f.shaped for f in faults):
+        faults = [f.filled() for f in faults]
     return jax.tree.map(lambda *x: jnp.asarray(np.stack([np.asarray(a) for a in x])), *faults)
 
 

@@ -79,6 +79,8 @@ from ._schedules import random_amplitude_sequence as random_amplitude_sequence
 from ._schedules import staircase as staircase
 from ._tuning import fopdt_step_fit as fopdt_step_fit
 from ._tuning import tune_pid as tune_pid
+from ._tuning import CONTROLLERS as CONTROLLERS
+from ._tuning import controller_gains as controller_gains
 from ._closed_loop import Controller as Controller
 from ._closed_loop import default_controller as default_controller
 from ._closed_loop import simulate_closed_loop as simulate_closed_loop

@@ -302,11 +302,15 @@ def _rollout_block(params, controller, throttle, offset, faults, keys, fuel0, y0
     solver = integrator.solver(_stacked_diagonal, stiff_rows())
     steps = integrator.step_sizes(dt)
 
-    def measured(y_true, active, k):
+    def measured(y_true, active, k, t):
+        off, stuck = faults.sensor_offsets(t)
+        if off is not None:
+            off, stuck = off.T, stuck.T  # (4, b)
         if keys is None:
-            return measure(y_true, active)
-        return jax.vmap(lambda yt, ac, kk: measure(yt, ac, noise, jax.random.fold_in(kk, k)),
-                        in_axes=(1, 1, 0), out_axes=1)(y_true, active, keys)
+            return measure(y_true, active, offset=off, stuck=stuck)
+        return jax.vmap(lambda yt, ac, kk, o, s: measure(yt, ac, noise, jax.random.fold_in(
+            kk, k), offset=o, stuck=s), in_axes=(1, 1, 0, 1, 1), out_axes=1)(
+            y_true, active, keys, off, stuck)
 
     u0 = Inputs(throttle_t[0], fuel0)
     lag0 = None
@@ -324,10 +328,10 @@ def _rollout_block(params, controller, throttle, offset, faults, keys, fuel0, y0
         active = faults.active(t).T  # (6, b): fault kind first, as the sub-models index it
         y_true = true_outputs(params, state, u_prev, active, options)  # (4, b)
         if sensors is None:
-            y_meas = measured(y_true, active, k)
+            y_meas = measured(y_true, active, k, t)
         else:  # lag, fault gain and noise, quantisation (`_sensors`)
             y_lag, lag = lag_step(coef, lag, y_true)
-            y_meas = quantise(measured(y_lag, active, k), resolution)
+            y_meas = quantise(measured(y_lag, active, k, t), resolution)
         afr_inst = flows(params, state, u_prev, active).afr
         base = controller.table(a) + off
         fuel, pid_next, terms = pid_update(controller.gains, pid, y_meas[3], base, dt)
@@ -356,7 +360,7 @@ def _rollout_block(params, controller, throttle, offset, faults, keys, fuel0, y0
                                        (y, jnp.asarray(steps[0], dtype)), unroll=unroll)[0]
         ok = ok & jnp.all(jnp.isfinite(y_next), axis=0)
         rec = dict(fuel=fuel, y_meas=y_meas, y_true=y_true, afr=afr_inst,
-                   label=jax.vmap(fault_label, in_axes=1)(active))
+                   label=jax.vmap(fault_label)(faults.in_force(t)))
         if record == "full":
             rec.update(active=active, state=state, terms=terms)
         return (y_next, inputs, pid_next, ok, lag), rec

@@ -190,7 +190,8 @@ def _closed_loop(params, controller, throttle, offset, dt, t0, faults, start, y0
             fuel, pid_next = jnp.maximum(base, 0.0), pid
         inputs = Inputs(a, fuel)
         y_next, ok_k = advance(params, options, integrator, dt, active, y, t, inputs)
-        rec = (t, a, fuel, y_meas, y_true, afr_inst, active, fault_label(active), y, terms)
+        rec = (t, a, fuel, y_meas, y_true, afr_inst, active, fault_label(faults.in_force(t)), y,
+               terms)
         return (y_next, inputs, pid_next, ok & ok_k, lag), rec
 
     carry0 = (y0, u0, pid_init(throttle.dtype), ok0, lag0)

@@ -33,17 +33,25 @@ def true_outputs(params: EngineParams, y: EngineState, inputs: Inputs, active,
 
 
 def measure(y_true: Float[Array, "4"], active: Float[Array, "6"], noise=0.0,
-            key=None) -> Float[Array, "4"]:
-    """Measured outputs: true × (1 + sensor fault) × (1 + noise·ε), ε ~ N(0, 1).
+            key=None, *, offset=None, stuck=None) -> Float[Array, "4"]:
+    """Measured outputs: true × (1 + sensor fault) × (1 + noise·ε) + offset, ε ~ N(0, 1);
+    a stuck sensor reads its offset alone.
 
     **Arguments:**
     - `y_true`: (4,) true outputs.
     - `active`: (6,) fault magnitudes in force.
     - `noise`: relative standard deviation of the sensor noise, scalar or (4,); 0 = off.
     - `key`: a `jax.random` key; needed only when the noise is non-zero.
+    - `offset`: (4,) additive sensor offsets in force [output units], or `None` (none);
+      `stuck`: (4,) bool, the sensors stuck at their `offset`, or `None`
+      (`FaultSet.sensor_offsets`). Zero offsets and no stuck sensor give the readings
+      without them bit for bit.
     """
     y = y_true * sensor_factors(active)
-    if key is None:
-        return y
-    eps = jax.random.normal(key, y.shape, dtype=y.dtype)
-    return y * (1.0 + jnp.asarray(noise, y.dtype) * eps)
+    if key is not None:
+        eps = jax.random.normal(key, y.shape, dtype=y.dtype)
+        y = y * (1.0 + jnp.asarray(noise, y.dtype) * eps)
+    if offset is not None:
+        off = jnp.asarray(offset, y.dtype)
+        y = y + off if stuck is None else jnp.where(stuck, off, y + off)
+    return y

@@ -42,12 +42,14 @@ def observe(params, options, noise, key, y, t, k, faults, u_prev, sensors=None,
     active = faults.active(t)
     y_true = true_outputs(params, y, u_prev, active, options)
     k_noise = None if key is None else jax.random.fold_in(key, k)
+    offset, stuck = faults.sensor_offsets(t)
     if sensors is None:
-        y_meas = measure(y_true, active, noise, k_noise)
+        y_meas = measure(y_true, active, noise, k_noise, offset=offset, stuck=stuck)
     else:
         coef, memory = lag
         y_lag, memory = lag_step(coef, memory, y_true)
-        y_meas = quantise(measure(y_lag, active, noise, k_noise), sensors.resolution)
+        y_meas = quantise(measure(y_lag, active, noise, k_noise, offset=offset, stuck=stuck),
+                          sensors.resolution)
         lag = (coef, memory)
     afr_inst = flows(params, y, u_prev, active).afr
     return active, y_true, y_meas, afr_inst, lag
@@ -140,7 +142,7 @@ def _simulate(params, throttle, fuel, dt, t0, faults, y0, options, integrator, n
                                                         faults, u_prev, sensors, lag)
         inputs = Inputs(a, u)
         y_next, ok_k = advance(params, options, integrator, dt, active, y, t, inputs)
-        rec = (t, a, u, y_meas, y_true, afr_inst, active, fault_label(active), y)
+        rec = (t, a, u, y_meas, y_true, afr_inst, active, fault_label(faults.in_force(t)), y)
         return (y_next, inputs, ok & ok_k, lag), rec
 
     (_, _, ok, _), rec = jax.lax.scan(body, (y0, u_first, ok0, lag0),

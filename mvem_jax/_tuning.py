@@ -79,3 +79,34 @@ def tune_pid(
     info = {"K_afr_per_kg_s": gain, "tau_s": tau, "theta_s": theta, "tau_c_s": tau_c,
             "throttle_deg": throttle_deg, "method": "FOPDT two-point fit + SIMC PI"}
     return PIDGains(kp=kp, ti=ti, td=0.0, setpoint=setpoint), info
+
+
+CONTROLLERS: tuple[str, ...] = ("paper", "tuned")
+"""The named PID gain sets: the paper's eq. 11 and the SIMC-tuned PI of `tune_pid`."""
+
+
+def controller_gains(name: str = "paper", params: EngineParams | None = None,
+                     table: FeedForwardTable | None = None, *,
+                     options: ModelOptions = ModelOptions()) -> PIDGains:
+    """The PID gains of a named controller, built the same way everywhere.
+
+    **Arguments:**
+    - `name`: `"paper"` (eq. 11, `paper_gains()`: a loop so slow it is practically
+      feed-forward only) or `"tuned"` (the SIMC PI of `tune_pid` with its defaults: the
+      tight choice τ_c = dead time at the highest-gain point, 20°, a real lambda loop
+      that compensates faults in the fuel command).
+    - `params`, `table`, `options`: the engine and the feed-forward table the tuned gains
+      are found on (defaults: `EngineParams()` and its calibrated table); not used by
+      `"paper"`.
+
+    **Returns:** a `PIDGains`.
+    """
+    from ._checks import did_you_mean
+    from ._pid import paper_gains
+
+    if name == "paper":
+        return paper_gains()
+    if name == "tuned":
+        return tune_pid(params, table, options=options)[0]
+    raise ValueError(f"controller name must be one of {', '.join(CONTROLLERS)}, got "
+                     f"{name!r}{did_you_mean(name, CONTROLLERS)}")

@@ -7,7 +7,10 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from .._models._classifier import select_hidden
+from .._detection._isolation import isolate
+from .._detection._rejection import rejection_threshold
+from .._detection._thresholds import detect
+from .._models._classifier import classify, select_hidden
 from ._config import TRAIN_FACTORS, TrainConfig
 
 
@@ -47,3 +50,23 @@ def fit_classifiers(cfg: TrainConfig, srole: dict, raw_short, labels_short, base
                                             f"{f:+g}" for f in TRAIN_FACTORS)}
     chosen = max(comparison, key=lambda n: max(comparison[n]["validation_accuracy"].values()))
     return classifiers, comparison, chosen
+
+
+def fit_rejection(cfg: TrainConfig, detector, srole: dict, raw_short, filtered_short,
+                  labels_short) -> float:
+    """The `unknown` rule's threshold: the `cfg.unknown_share` quantile of the fit
+    (`fdi.class_fit`) over the alarmed faulty samples of the classifier-choice
+    (validation) runs, under the trained detector's bands and chosen classifier."""
+    idx = [i for r, i in srole.items() if r.startswith("cls_val:")]
+    W = cfg.warmup
+
+    def one(e, f):
+        a = detect(f, detector.thresholds, detector.n_consecutive).alarm
+        iso = isolate(classify(detector.classifier, e), a, mu=detector.mu,
+                      threshold=detector.isolation_threshold)
+        return a, iso.filtered
+
+    a, sf = jax.jit(jax.vmap(one))(jax.numpy.asarray(raw_short[idx]),
+                                   jax.numpy.asarray(filtered_short[idx]))
+    return rejection_threshold(np.asarray(sf)[:, W:], np.asarray(a)[:, W:],
+                               np.asarray(labels_short)[idx, W:], share=cfg.unknown_share)

@@ -53,11 +53,24 @@ class TrainConfig:
     unseen_seeds: int = 3  # realisations per unseen-magnitude kind
     kmeans_restarts: int = 4
     compare_paper_settings: bool = True  # also fit μ = 0.98 and the 16-input reading
+    controller: str = "paper"  # the ECU's PID (mvem_jax.controller_gains): "paper" | "tuned"
+    out_of_range_seeds: int = 2  # realisations per out-of-range kind (fdi.OUT_OF_RANGE)
+    unknown_share: float = 0.05  # share of alarmed faulty validation samples said "unknown"
 
     def __post_init__(self):
         if self.band_rule not in ("conformal", "quantile"):
             raise ValueError(f"band_rule must be 'conformal' or 'quantile', got "
                              f"{self.band_rule!r}")
+        import mvem_jax as mj
+
+        if self.controller not in mj.CONTROLLERS:
+            raise ValueError(f"controller must be one of {', '.join(mj.CONTROLLERS)}, got "
+                             f"{self.controller!r}")
+        if not 0 <= self.out_of_range_seeds <= 10:
+            raise ValueError(f"out_of_range_seeds must be in 0..10, got "
+                             f"{self.out_of_range_seeds!r}")
+        if not 0.0 < self.unknown_share < 0.5:
+            raise ValueError(f"unknown_share must be in (0, 0.5), got {self.unknown_share!r}")
 
     @property
     def spec(self) -> str:
@@ -74,6 +87,7 @@ class TrainConfig:
         """A smaller configuration for smoke runs (one model candidate, fewer classifiers
         and realisations)."""
         return cls(classifier_hidden=(50,), extra_seeds=4, unseen_seeds=1, kmeans_restarts=2,
+                   out_of_range_seeds=1,
                    model_candidates=(("paper_text", 5.0),), n_holdout=200,
                    classifier_features=("direction",), compare_paper_settings=False)
 
@@ -125,7 +139,11 @@ def data_roles(cfg: TrainConfig, seed: int, n_test: int) -> dict:
         "Table 4 sequences (headline, robustness)": f"seeds {base + 100}..{base + 99 + n_test}",
         "fault-free FAR": f"seeds {base + 200}..{base + 199 + n_test}",
         "unseen magnitudes and onsets": f"seeds from {base + 300}",
-        "note": "no choice was made on the Table 4, fault-free, hold-out or unseen seeds",
+        "out-of-range magnitudes and fault shapes":
+            f"seeds {base + 60_000} + 10 x kind + 0..{cfg.out_of_range_seeds - 1}",
+        "unknown-rule threshold": "the classifier-choice (validation) runs",
+        "note": "no choice was made on the Table 4, fault-free, hold-out, unseen or "
+                "out-of-range seeds",
     }
 
 # The paper's Table 5: free-run MAE of its 15-unit independent model, outputs scaled to [0, 1]

@@ -16,7 +16,7 @@ from .._detection._detector import Detector, diagnose
 from .._detection._thresholds import Thresholds
 from .._scenarios import inputs_of
 from ._bands import fit_bands
-from ._classify import fit_classifiers
+from ._classify import fit_classifiers, fit_rejection
 from ._config import TRAIN_STAGES, StageLog, TrainConfig
 from ._model import fit_model
 from ._plans import scenario_plans, simulate_plan
@@ -43,6 +43,11 @@ class TrainedDetector(eqx.Module):
       every run under the trained model, `(B, N, 4)`.
     - `closed_loop`: the staircase start-up runs of the closed loop (steady and empty-film
       starts), a batched `mvem_jax.Trajectory` of two.
+    - `rejection_threshold`: the fit below which an alarmed sample's isolation says
+      `unknown` (`fdi.reject_unknown`), calibrated on the classifier-choice runs so that
+      `config.unknown_share` of their alarmed faulty samples would.
+    - `dropped_runs`: the classifier runs left out because their closed loop failed
+      (the engine driven out of its envelope), by role name.
     """
 
     detector: Detector
@@ -74,6 +79,8 @@ class TrainedDetector(eqx.Module):
     raw_short: np.ndarray
     filtered_short: np.ndarray
     closed_loop: Any
+    rejection_threshold: float = eqx.field(static=True, default=float("nan"))
+    dropped_runs: tuple[str, ...] = eqx.field(static=True, default=())
 
     @property
     def hidden_classifier(self) -> int:
@@ -124,13 +131,17 @@ def train_detector(cfg: TrainConfig | None = None, seed: int = 0, *,
 
     st.start(TRAIN_STAGES[0])
     table = mj.calibrate_feedforward(P)
-    ctrl = mj.Controller(table, mj.paper_gains())
+    ctrl = mj.Controller(table, mj.controller_gains(cfg.controller, P, table))
     st.done()
 
     st.start(TRAIN_STAGES[1])
     long_plan, short_plan = scenario_plans(cfg, base, n_test)
     trajs = simulate_plan(P, ctrl, long_plan, cfg.n_samples, cfg)
-    short = simulate_plan(P, ctrl, short_plan, cfg.short_samples, cfg)
+    # a classifier run may leave the engine's envelope (a tight loop that follows a badly
+    # scaled AFR sensor runs the engine far lean): such runs are dropped from its data
+    short = simulate_plan(P, ctrl, short_plan, cfg.short_samples, cfg,
+                          tolerate=("cls_train:", "cls_val:"))
+    dropped = tuple(short_plan[i][0] for i in np.flatnonzero(~np.asarray(short.ok)))
     role = {p[0]: i for i, p in enumerate(long_plan)}
     srole = {p[0]: i for i, p in enumerate(short_plan)}
     U, Y, Yc = inputs_of(trajs), trajs.y_meas, trajs.y_true
@@ -165,13 +176,15 @@ def train_detector(cfg: TrainConfig | None = None, seed: int = 0, *,
             f"{calib.bound:.2e} <= target {cfg.target_far:g} ({calib.n_runs} runs)")
 
     st.start(TRAIN_STAGES[5])
-    classifiers, comparison, chosen = fit_classifiers(cfg, srole, raw_s, slabels, base)
+    kept = {r: i for r, i in srole.items() if r not in dropped}
+    classifiers, comparison, chosen = fit_classifiers(cfg, kept, raw_s, slabels, base)
     clf = classifiers[chosen]
-    st.done(f"chosen: {chosen}, hidden {comparison[chosen]['hidden']} (validation accuracy "
-            + ", ".join(f"{n}: {max(c['validation_accuracy'].values()):.3f}"
-                        for n, c in comparison.items()) + ")")
     detector = Detector(model, thresholds, clf, cfg.filter_mu, cfg.isolation_threshold,
                         cfg.n_consecutive)
+    tau = fit_rejection(cfg, detector, kept, raw_s, filt_s, slabels)
+    st.done(f"chosen: {chosen}, hidden {comparison[chosen]['hidden']} (validation accuracy "
+            + ", ".join(f"{n}: {max(c['validation_accuracy'].values()):.3f}"
+                        for n, c in comparison.items()) + f"); unknown below fit {tau:.3f}")
     return TrainedDetector(
         detector=detector, config=cfg, seed=int(seed), params=P, table=table, controller=ctrl,
         model=model, model_info=model_info, thresholds=thresholds,
@@ -179,4 +192,4 @@ def train_detector(cfg: TrainConfig | None = None, seed: int = 0, *,
         classifiers=classifiers, classifier_comparison=comparison, classifier_chosen=chosen,
         plan=long_plan, role=role, trajs=trajs, labels=labels, short_plan=short_plan,
         srole=srole, labels_short=slabels, U=U, Y=Y, raw=raw, filtered=filt, raw_short=raw_s,
-        filtered_short=filt_s, closed_loop=cl)
+        filtered_short=filt_s, closed_loop=cl, rejection_threshold=tau, dropped_runs=dropped)

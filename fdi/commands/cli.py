@@ -150,17 +150,15 @@ def cmd_reproduce(args) -> int:
     _x64()
     from . import reproduce
 
-    m = reproduce.main(quick=args.quick, seed=args.seed, out_dir=args.out)
+    m = reproduce.main(quick=args.quick, seed=args.seed, out_dir=args.out, controller=args.pid)
     return 0 if m["summary"]["all_detected"] else 1
 
 
 def _controller(mj, params, gains: str):
     table = mj.calibrate_feedforward(params)
-    if gains == "tuned":
-        return mj.Controller(table, mj.tune_pid(params, table)[0])
     if gains == "none":
         return mj.Controller(table, mj.PAPER_GAINS, feedback=False)
-    return mj.Controller(table, mj.PAPER_GAINS)
+    return mj.Controller(table, mj.controller_gains(gains, params, table))
 
 
 SIMULATE_DESCRIPTION = """\
@@ -252,6 +250,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quick", action="store_true", help="a fast run (fewer seeds and "
                    "classifier candidates) with the same protocol")
     r.add_argument("--seed", type=SEED, default=0, help=COMMON_HELP["seed"])
+    r.add_argument("--pid", choices=mj.CONTROLLERS, default="paper",
+                   help="the ECU's PID: the paper's eq. 11 (practically feed-forward only) or "
+                        "the SIMC-tuned PI (a tight lambda loop that compensates faults in the "
+                        "fuel command)")
     r.set_defaults(func=cmd_reproduce)
 
     c = sub.add_parser(
@@ -281,7 +283,8 @@ def build_parser() -> argparse.ArgumentParser:
                    " (schedule and noise)")
     s.add_argument("--noise", type=real(0.0, 1.0), default=0.0,
                    help="relative sensor noise (std as a fraction of each value), in [0, 1]")
-    s.add_argument("--gains", choices=("paper", "tuned", "none"), default="paper",
+    s.add_argument("--pid", "--gains", dest="gains", choices=(*mj.CONTROLLERS, "none"),
+                   default="paper",
                    help="PID gains: the paper's eq. 11, our SIMC-tuned PI, or FF only")
     s.add_argument("--start", choices=("steady", "empty_film"), default="steady",
                    help="initial state: the steady state at the first throttle, or the same "

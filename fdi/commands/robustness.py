@@ -261,11 +261,14 @@ def _done_when(result: dict) -> dict:
 
 
 def main(*, quick: bool = False, seed: int = 0, out_dir="results/robustness",
-         detector_dir=None, config: Config | None = None, verbose: bool = True) -> dict:
+         detector_dir=None, config: Config | None = None, controller: str = "paper",
+         verbose: bool = True) -> dict:
     """Run the study; write `out_dir/robustness.json` and `out_dir/robustness.png`.
 
     `detector_dir`: load the detector saved there (`fdi.save_detector`) instead of training
     the nominal one with `reproduce`'s `train` (quick settings with `quick`).
+    `controller`: the ECU's PID on every engine (`mvem_jax.CONTROLLERS`), also the one the
+    nominal detector is trained under.
 
     **Returns:** the result dict (also written to `robustness.json`)."""
     jax.config.update("jax_enable_x64", True)
@@ -277,7 +280,8 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/robustness",
     out = mj.output_dir(out_dir)
     cfg = config or (Config.quick() if quick else Config())
     t0 = time.perf_counter()
-    rcfg = fdi.TrainConfig.quick() if quick else fdi.TrainConfig()
+    rcfg = dataclasses.replace(fdi.TrainConfig.quick() if quick else fdi.TrainConfig(),
+                               controller=controller)
     if detector_dir is None:
         if verbose:
             print("training the nominal detector (fdi.train_detector, "
@@ -290,7 +294,8 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/robustness",
         det_info = {"source": f"loaded from {detector_dir}", "meta": meta}
     t_train = time.perf_counter() - t0
     P0 = mj.EngineParams()
-    ctrl = mj.Controller(mj.calibrate_feedforward(P0), mj.PAPER_GAINS)
+    table0 = mj.calibrate_feedforward(P0)
+    ctrl = mj.Controller(table0, mj.controller_gains(controller, P0, table0))
     fns = _detectors(det, cfg)
     root = jax.random.key(int(seed))
     k_fleet = jax.random.fold_in(root, _TAG_FLEET)
@@ -339,8 +344,9 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/robustness",
             "faults": "paper magnitudes (mvem_jax.PAPER_MAGNITUDES) in the Table 4 windows "
                       f"(50 samples), every onset moved by the {cfg.learn}-sample "
                       "commissioning window",
-            "controller": "the nominal engine's feed-forward table and the paper's PID on "
-                          "every engine (the ECU is calibrated once, for the nominal engine)",
+            "controller": f"{controller}: the nominal engine's feed-forward table and the "
+                          f"{controller} PID (mvem_jax.controller_gains) on every engine "
+                          "(the ECU is calibrated and tuned once, for the nominal engine)",
             "scoring": f"both detectors scored after the first {cfg.learn} samples "
                        f"(commissioning); grace {cfg.grace} samples after each fault; "
                        "far_fault_free on the fault-free runs, detection_probability, fia "
@@ -394,10 +400,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=SEED, default=0, help="training and evaluation seed")
     p.add_argument("--detector", default=None,
                    help="folder of a saved detector (fdi.save_detector) instead of training")
+    p.add_argument("--pid", choices=mj.CONTROLLERS, default="paper",
+                   help="the ECU's PID on every engine (and the one the nominal detector is "
+                        "trained under): the paper's eq. 11 or the SIMC-tuned PI")
     p.set_defaults(func=cmd_robustness)
     return p
 
 
 def cmd_robustness(args) -> int:
-    main(quick=args.quick, seed=args.seed, out_dir=args.out, detector_dir=args.detector)
+    main(quick=args.quick, seed=args.seed, out_dir=args.out, detector_dir=args.detector,
+         controller=args.pid)
     return 0

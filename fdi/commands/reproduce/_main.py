@@ -50,14 +50,19 @@ def _decide(det, clf, raw, filtered, thresholds):
 
 
 def main(*, quick: bool = False, seed: int = 0, out_dir="results",
-         config: fdi.TrainConfig | None = None,
+         config: fdi.TrainConfig | None = None, controller: str | None = None,
          verbose: bool = True) -> dict:
     """Run the pipeline; write figures, `report.md` and `metrics.json` into `out_dir`.
+
+    `controller` (`"paper"` or `"tuned"`, `mvem_jax.CONTROLLERS`) replaces the config's
+    ECU PID when given.
 
     **Returns:** the metrics dict (also written to `out_dir/metrics.json`)."""
     jax.config.update("jax_enable_x64", True)
     out = mj.output_dir(out_dir)
     cfg = config or (fdi.TrainConfig.quick() if quick else fdi.TrainConfig())
+    if controller is not None:
+        cfg = dataclasses.replace(cfg, controller=controller)
     t_start = time.perf_counter()
     st = fdi.StageLog(STAGES, verbose)
     n_test = 1 + cfg.extra_seeds
@@ -71,7 +76,10 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results",
     ff_idx = [role[f"ff:{j}"] for j in range(n_test)]
     unseen_idx = {k: [role[f"unseen:{k}:{j}"] for j in range(cfg.unseen_seeds)]
                   for k in fdi.UNSEEN}
-    every = test_idx + ff_idx + [i for v in unseen_idx.values() for i in v]
+    oor_idx = {k: [role[f"oor:{k}:{j}"] for j in range(cfg.out_of_range_seeds)]
+               for k in fdi.OUT_OF_RANGE}
+    every = (test_idx + ff_idx + [i for v in unseen_idx.values() for i in v]
+             + [i for v in oor_idx.values() for i in v])
     pos = {i: n for n, i in enumerate(every)}
     raw, filt = tr.raw[every], tr.filtered[every]
     alarm, decision, scores_f = _decide(det, tr.classifier, raw, filt, thresholds)
@@ -117,6 +125,7 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results",
         unseen_variants[name] = {k: v["fia"] for k, v in res.items()}
         if name == tr.classifier_chosen:
             unseen = res
+    out_of_range = _out_of_range(tr, every, pos, oor_idx, test_idx, alarm, decision, scores_f)
     main_seq, main_ng = per_seed[0], per_seed_ng[0]
     band_cmp = {}
     for n in bands_alt:
@@ -144,6 +153,7 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results",
         f"{W}-sample warm-up, no grace; design used other seeds")
     metrics = {
         "version": mj.__version__,
+        "controller": cfg.controller,
         "seed": int(seed),
         "quick": bool(quick),
         "config": dataclasses.asdict(cfg),
@@ -157,7 +167,8 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results",
             "afr_end_of_step": settled.tolist(),
             "first_step_overshoot_pct": float(
                 100 * (np.max(np.asarray(cl.afr_instant[1])) / 14.7 - 1)),
-            "protocol": "paper staircase 20..60 deg, model-calibrated table, eq. 11 PID; "
+            "protocol": "paper staircase 20..60 deg, model-calibrated table, "
+                        f"{_PID_TEXT[cfg.controller]}; "
                         "settled = last sample of each 2-s step (EGO-sensor AFR); overshoot "
                         "= peak instantaneous AFR after an empty-fuel-film start",
         },
@@ -189,7 +200,10 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results",
                               + ", ".join(f"{k} {v:+g}" for k, v in fdi.UNSEEN.items())
                               + "; the leak keeps its sign), "
                               f"{cfg.unseen_seeds} fresh seeds each; no classifier trained "
-                              "on these factors or onsets")),
+                              "on these factors or onsets"),
+                          dropped_classifier_runs=list(tr.dropped_runs),
+                          out_of_range=out_of_range["kinds"],
+                          unknown_rule=out_of_range["rule"]),
         "protocol": main_seq["protocol"],
         "seeds": [{"seed": s["seed"], "detection": s["detection"], "isolation": s["isolation"],
                    "far_no_grace": n["detection"]["false_alarm_rate"],
@@ -218,6 +232,45 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results",
               f"mean FIA {s['mean_fia']:.3f}; wrote {out / 'report.md'} and "
               f"{out / 'metrics.json'}")
     return metrics
+
+
+_PID_TEXT = {"paper": "eq. 11 PID", "tuned": "SIMC-tuned PI (mvem_jax.controller_gains)"}
+
+
+def _out_of_range(tr, every, pos, oor_idx, test_idx, alarm, decision, scores_f) -> dict:
+    """`isolation.out_of_range` (per kind) and the `unknown` rule's record."""
+    cfg, tau = tr.config, tr.rejection_threshold
+    times = cfg.dt * np.arange(cfg.n_samples)
+    kinds = {}
+    for kind, idx in oor_idx.items():
+        j = [pos[i] for i in idx]
+        faults = fdi.out_of_range_faults(kind, cfg.dt)
+        in_force = np.asarray(jax.vmap(faults.in_force)(jnp.asarray(times)))
+        d = np.asarray(fdi.reject_unknown(decision[j], scores_f[j], alarm[j], tau))
+        kinds[kind] = dict(fdi.score_out_of_range(
+            alarm[j], d, np.broadcast_to(in_force, (len(j), *in_force.shape)), dt=cfg.dt,
+            warmup=cfg.warmup, grace=cfg.grace), seeds=[tr.plan[i][1] for i in idx])
+    # the same rule on the in-distribution Table 4 sequences, for reference
+    j = [pos[i] for i in test_idx]
+    t4 = np.asarray(jax.vmap(fdi.table4_faults(cfg.dt).in_force)(jnp.asarray(times)))
+    d = np.asarray(fdi.reject_unknown(decision[j], scores_f[j], alarm[j], tau))
+    ref = fdi.score_out_of_range(alarm[j], d, np.broadcast_to(t4, (len(j), *t4.shape)),
+                                 dt=cfg.dt, warmup=cfg.warmup, grace=cfg.grace)
+    rule = {"threshold": tau, "share_target": cfg.unknown_share,
+            "table4_unknown_share": ref["unknown_share"], "table4_fia": ref["fia"],
+            "rule": "while the detector alarms, the decision is 'unknown' when the largest "
+                    "filtered classifier output over the fault classes (fdi.class_fit) is "
+                    "below the threshold; the threshold is the share_target quantile of "
+                    "that fit over the alarmed faulty samples of the classifier-choice "
+                    "(validation) runs",
+            "protocol": "per kind, fresh seeds (data_roles); episodes = stretches with a "
+                        "fault in force (merged when closer than the grace window); "
+                        "detection_probability = episodes with an alarm before the grace "
+                        "window ends; fia = alarmed faulty samples decided as a fault in "
+                        "force (either of a pair); unknown_share = the same samples "
+                        "decided unknown (fdi.score_out_of_range); kinds: "
+                        + "; ".join(f"{k}: {v}" for k, v in fdi.OUT_OF_RANGE.items())}
+    return {"kinds": kinds, "rule": rule}
 
 
 class _FigDiag:

@@ -241,10 +241,28 @@ def _headline(w, m) -> None:
         w(f"| {n} | " + " | ".join(
             f"{iso['unseen'][k]['per_fault'][n]['detected']:.2f} / "
             f"{iso['unseen'][k]['per_fault'][n]['isolated']:.2f}" for k in kinds) + " |")
+    _out_of_range(w, iso)
     w("\n### Which data chose what\n")
     for k, v in m["data_roles"].items():
         w(f"- {k}: {v}")
     w("")
+
+
+def _out_of_range(w, iso) -> None:
+    rule = iso["unknown_rule"]
+    w("\n### Faults outside everything trained (`isolation.out_of_range`)\n")
+    w(rule["protocol"] + ".\n")
+    w(f"Isolation may answer `unknown`: {rule['rule']} (threshold {rule['threshold']:.3f}, "
+      f"target share {rule['share_target']:g}; on the Table 4 sequences it says unknown on "
+      f"{_fmt(rule['table4_unknown_share'])} of the alarmed faulty samples, FIA "
+      f"{_fmt(rule['table4_fia'])}).\n")
+    w("| kind | runs | episodes | detection probability | mean delay [s] | FIA | unknown "
+      "share | FAR |")
+    w("|---|---|---|---|---|---|---|---|")
+    for k, v in iso["out_of_range"].items():
+        w(f"| {k} | {v['n_runs']} | {v['n_episodes']} | {_fmt(v['detection_probability'])} | "
+          f"{_fmt(v['mean_delay_s'], 1)} | {_fmt(v['fia'])} | {_fmt(v['unknown_share'])} | "
+          f"{_fmt(v['far'], 4)} |")
 
 
 def write_report(out: Path, cfg, m: dict, figs: dict) -> None:
@@ -252,12 +270,16 @@ def write_report(out: Path, cfg, m: dict, figs: dict) -> None:
     w = L.append
     w("# mvem-fdi: reproduction of *Failure detection of closed-loop systems and application "
       "to SI engines*\n")
-    w(f"Package version {m['version']}, seed {m['seed']}{' (quick mode)' if m['quick'] else ''}."
+    w(f"Package version {m['version']}, seed {m['seed']}{' (quick mode)' if m['quick'] else ''}"
+      f", controller `{m['controller']}`."
       " Every number below was computed by this run; `metrics.json` holds them all.\n")
     w("## Protocol\n")
     p = m["protocol"]
-    w(f"- Engine: Hendricks MVEM (1.275 L parameter set of `docs/engine.md`), closed loop: "
-      "model-calibrated feed-forward table + the paper's eq. 11 PID on the EGO-sensor AFR, "
+    w("- Engine: Hendricks MVEM (1.275 L parameter set of `docs/engine.md`), closed loop: "
+      "model-calibrated feed-forward table + "
+      + ("the paper's eq. 11 PID" if cfg.controller == "paper" else
+         "the SIMC-tuned PI (`mvem_jax.controller_gains('tuned')`, a tight lambda loop)")
+      + " on the EGO-sensor AFR, "
       f"sampled at {cfg.dt} s (every data set; the paper's 0.02 s fault data would need a "
       "second model).")
     w(f"- Sensor noise: {cfg.noise:.1%} relative std on all four sensors (the paper gives no "
