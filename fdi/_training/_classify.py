@@ -68,5 +68,7 @@ def fit_rejection(cfg: TrainConfig, detector, srole: dict, raw_short, filtered_s
 
     a, sf = jax.jit(jax.vmap(one))(jax.numpy.asarray(raw_short[idx]),
                                    jax.numpy.asarray(filtered_short[idx]))
-    return rejection_threshold(np.asarray(sf)[:, W:], np.asarray(a)[:, W:],
-                               np.asarray(labels_short)[idx, W:], share=cfg.unknown_share)
+    a, lab = np.asarray(a)[:, W:], np.asarray(labels_short)[idx, W:]
+    if not np.any(a & (lab != 0)):  # no alarm on a fault (bands too wide): no rejection
+        return float("nan")
+    return rejection_threshold(np.asarray(sf)[:, W:], a, lab, share=cfg.unknown_share)

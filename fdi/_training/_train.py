@@ -146,6 +146,10 @@ def train_detector(cfg: TrainConfig | None = None, seed: int = 0, *,
     srole = {p[0]: i for i, p in enumerate(short_plan)}
     U, Y, Yc = inputs_of(trajs), trajs.y_meas, trajs.y_true
     Us, Ys = inputs_of(short), short.y_meas
+    if dropped:  # their (non-finite) records are replaced by a healthy run's, never used
+        bad = jnp.asarray(~np.asarray(short.ok))[:, None, None]
+        i0 = srole["cal:0"]
+        Us, Ys = jnp.where(bad, Us[i0], Us), jnp.where(bad, Ys[i0], Ys)
     labels, slabels = np.asarray(trajs.label), np.asarray(short.label)
     # start-up figures of the closed loop (staircase, steady and empty-film starts)
     stair = mj.staircase()

@@ -256,7 +256,7 @@ def _out_of_range(tr, every, pos, oor_idx, test_idx, alarm, decision, scores_f) 
     d = np.asarray(fdi.reject_unknown(decision[j], scores_f[j], alarm[j], tau))
     ref = fdi.score_out_of_range(alarm[j], d, np.broadcast_to(t4, (len(j), *t4.shape)),
                                  dt=cfg.dt, warmup=cfg.warmup, grace=cfg.grace)
-    rule = {"threshold": tau, "share_target": cfg.unknown_share,
+    rule = {"threshold": tau if np.isfinite(tau) else None, "share_target": cfg.unknown_share,
             "table4_unknown_share": ref["unknown_share"], "table4_fia": ref["fia"],
             "rule": "while the detector alarms, the decision is 'unknown' when the largest "
                     "filtered classifier output over the fault classes (fdi.class_fit) is "

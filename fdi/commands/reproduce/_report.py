@@ -252,7 +252,7 @@ def _out_of_range(w, iso) -> None:
     rule = iso["unknown_rule"]
     w("\n### Faults outside everything trained (`isolation.out_of_range`)\n")
     w(rule["protocol"] + ".\n")
-    w(f"Isolation may answer `unknown`: {rule['rule']} (threshold {rule['threshold']:.3f}, "
+    w(f"Isolation may answer `unknown`: {rule['rule']} (threshold {_fmt(rule['threshold'])}, "
       f"target share {rule['share_target']:g}; on the Table 4 sequences it says unknown on "
       f"{_fmt(rule['table4_unknown_share'])} of the alarmed faulty samples, FIA "
       f"{_fmt(rule['table4_fia'])}).\n")
