@@ -71,22 +71,28 @@ def test_detector_at_the_scale_is_the_design_far(n_consecutive):
 
 
 def test_bound_holds_on_held_out_runs():
-    # Calibrate on 60 runs for target 2 %, many times; FAR of fresh runs (never design
-    # data), averaged over calibrations, stays under the bound (the guarantee is on
-    # average over calibration and new run), and each calibration's FAR is near it.
+    # Calibrate on 400 runs for target 2 %, many times, and score fresh runs (never design
+    # data). With n = 400 the bound's "+1" term is 1/401 = 0.0025, so the narrowest bands
+    # allowed have a design FAR of ~0.0175 and the check has room to fail both ways: the
+    # fresh FAR, averaged over calibrations (the guarantee is on average over calibration
+    # and new run), stays under the target, and above half of it (slack under 2x); it
+    # is near the calibration runs' own FAR (exchangeable runs).
     rng = np.random.default_rng(2)
-    target, n_cal = 0.02, 60
+    target, n_cal = 0.02, 400
     fresh = _runs(rng, 800)
-    fars, bounds = [], []
+    fars, bounds, design = [], [], []
     for _ in range(15):
         cal = fdi.conformal_bands(BASE, _runs(rng, n_cal), target=target, n_consecutive=2,
                                   warmup=10)
         a = _alarms(fresh, cal.thresholds, 2)
         fars.append(a[:, 10:].mean())
         bounds.append(cal.bound)
-    assert np.mean(fars) <= np.mean(bounds) <= target
+        design.append(cal.design_far)
+    assert np.mean(bounds) <= target
+    assert 0.5 * target < np.mean(fars) <= np.mean(bounds)
+    assert np.mean(fars) >= 0.85 * np.mean(design)
     # and the plain quantile rule on pooled samples does not control it: same data, its
     # 98 % per-channel quantile bands give a FAR well over the target on fresh runs
-    q = fdi.thresholds_from_fault_free(_runs(rng, n_cal)[:, 10:], quantile=0.99, margin=0.0)
+    q = fdi.thresholds_from_fault_free(_runs(rng, 60)[:, 10:], quantile=0.99, margin=0.0)
     a = _alarms(fresh, q, 2)
     assert a[:, 10:].mean() > target

@@ -71,10 +71,8 @@ def test_headline_metrics_from_fresh_data(run):
     assert set(unseen) == {"half", "paper", "x1.5", "flipped", "large"}
     assert all(v["fia"] >= 0.8 for v in unseen.values())
     assert "paper (fixed magnitude, raw)" in iso["unseen_variants"]
-    # Table 5: a test seed no selection used
-    model = m["model"]
-    assert isinstance(model["selection_seeds"], list)
-    assert model["test_seed"] not in model["selection_seeds"]
+    # Table 5's seeds against the data they name: tests/test_headline.py (the MAE is
+    # recomputed there from the test seed's run)
 
 
 @slow

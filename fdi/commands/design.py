@@ -72,6 +72,12 @@ def _sweep(P, ctrl, cfg, base_seed: int, per_cell: int, n_free: int, quick: bool
     return rows, trajs
 
 
+def train_config(quick: bool = False) -> fdi.TrainConfig:
+    """The training configuration of the detector whose model the designs share."""
+    return fdi.TrainConfig(classifier_hidden=(50,), extra_seeds=0, compare_paper_settings=False,
+                           **({"kmeans_restarts": 2} if quick else {}))
+
+
 def main(*, quick: bool = False, seed: int = 0, out_dir="results/detector_design",
          verbose: bool = True) -> dict:
 
@@ -85,8 +91,7 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/detector_design
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    cfg = fdi.TrainConfig(classifier_hidden=(50,), extra_seeds=0, compare_paper_settings=False,
-                          **({"kmeans_restarts": 2} if quick else {}))
+    cfg = train_config(quick)
     tr = fdi.train_detector(cfg, seed)
     det = tr.detector
     log(f"detector trained ({time.perf_counter() - t_start:.1f} s)")
