@@ -104,9 +104,9 @@ def main(*, out_dir="docs", quick: bool = False, seed: int = 0, verbose: bool = 
             record["figures"][name] = {
                 "command": f"mvem-fdi {command} --seed {seed}{flag}", "file": made,
                 "seed": seed, "quick": quick, **expected_settings(name, quick),
-                "wall_s": round(time.perf_counter() - t0, 1), "sha256": sha256(out / name)}
+                "sha256": sha256(out / name)}
             if verbose:
-                print(f"{name}: {command} ({record['figures'][name]['wall_s']} s)")
+                print(f"{name}: {command} ({time.perf_counter() - t0:.1f} s)")
     tmp_rec = out / (RECORD + ".tmp")
     tmp_rec.write_text(json.dumps(record, indent=2) + "\n")
     tmp_rec.replace(out / RECORD)
