@@ -4,6 +4,7 @@ command in a ```bash block parses (`--help`); `mkdocs build --strict` passes whe
 is installed (the `docs` extra)."""
 
 import re
+import runpy
 import shlex
 import shutil
 import subprocess
@@ -56,7 +57,7 @@ def _commands():
                 for part in line.split("&&"):
                     words = shlex.split(part)
                     if words[:1] == ["mvem-fdi"] and len(words) > 1:
-                        out.append((page.name, ["fdi.commands.cli", words[1]]))
+                        out.append((page.name, ["fdi.commands", words[1]]))
                     elif words[:2] == ["python", "-m"] and words[2].startswith(STUDY_PACKAGES):
                         out.append((page.name, [words[2]]))
                     elif words[:1] == ["python"] and words[1].startswith("examples/"):
@@ -72,16 +73,17 @@ def test_the_pages_hold_commands():
 
 
 @pytest.mark.parametrize("page,cmd", CMDS, ids=[" ".join(c) for _, c in CMDS])
-def test_bash_commands_parse(page, cmd):
+def test_bash_commands_parse(page, cmd, capsys, monkeypatch):
+    """In-process, as `python -m MODULE [SUB] --help` would run it (no JAX start-up per
+    command; `tests/test_layout.py` starts the command line in a fresh process)."""
     if cmd[0] == "runpy":  # an example script: it exists (tests/test_examples.py runs it)
         assert (ROOT / cmd[1]).is_file(), cmd
         return
-    r = subprocess.run([sys.executable, "-m", *cmd, "--help"], cwd=ROOT, capture_output=True,
-                       text=True, timeout=120, env={"PYTHONPATH": str(ROOT),
-                                                    "PATH": "/usr/bin:/bin",
-                                                    "MVEM_FDI_CACHE": "off"})
-    assert r.returncode == 0, (page, cmd, r.stderr[-2000:])
-    assert "usage" in r.stdout.lower()
+    monkeypatch.setattr(sys, "argv", [cmd[0], *cmd[1:], "--help"])
+    with pytest.raises(SystemExit) as exit_:
+        runpy.run_module(cmd[0], run_name="__main__", alter_sys=True)
+    assert exit_.value.code in (0, None), (page, cmd, capsys.readouterr().err[-2000:])
+    assert "usage" in capsys.readouterr().out.lower()
 
 
 def test_mkdocs_build_strict(tmp_path):
