@@ -99,6 +99,15 @@ from ._diagnosis._adapt import AdaptiveDiagnosis as AdaptiveDiagnosis
 from ._diagnosis._adapt import adapt_scan as adapt_scan
 from ._diagnosis._adapt import free_run_features as free_run_features
 from ._diagnosis._adapt import diagnose_adaptive as diagnose_adaptive
+from ._diagnosis._log_checks import LOG_COLUMNS as LOG_COLUMNS
+from ._diagnosis._log_checks import LogError as LogError
+from ._diagnosis._log_checks import check_log as check_log
+from ._diagnosis._log import LogDiagnosis as LogDiagnosis
+from ._diagnosis._log import LogEvent as LogEvent
+from ._diagnosis._log import diagnose_log as diagnose_log
+from ._diagnosis._log import estimate_events as estimate_events
+from ._diagnosis._log import log_events as log_events
+from ._diagnosis._log import log_false_alarm as log_false_alarm
 
 # --- the classifier and the whole detector (paper Fig. 18)
 from ._models._classifier import FaultClassifier as FaultClassifier

@@ -1,4 +1,4 @@
-"""Detection bands with a stated false-alarm guarantee (run-level split conformal).
+"""Detection bands with stated false-alarm bounds (run-level split conformal).
 
 The detector alarms at sample k when some channel has been outside its band for the last N
 samples (`fdi.detect`). With every band scaled by α about its centre, that alarm is exactly
@@ -7,23 +7,36 @@ of the score, so it is part of the design). The band *shape* (per-channel centre
 half-width) comes from one fault-free set (e.g. `thresholds_from_fault_free`); the common
 scale α is then chosen on n *other* fault-free runs, the calibration runs.
 
-**The bound.** Let the n calibration runs and a new run be exchangeable (independent seeds
-of the same closed loop, each with m scored samples after the warm-up; any dependence
-between the samples of one run is allowed). Let p̂(α) be the pooled fraction of the n·m
-calibration scores above α. Then, for the α chosen here, the expected per-sample
-false-alarm rate of the new run obeys
+**Setting.** The n calibration runs and a new run are exchangeable: independent seeds of
+the same closed loop (same engine, ECU, noise model and schedule generator), each started
+the same way and scored on m samples after a W-sample warm-up (W + m = the run length L).
+Any dependence between the samples of one run is allowed. The design fixes in advance a
+count c_max (the most calibration scores allowed above α) and takes α as the
+(c_max + 1)-th largest of the n·m calibration scores.
 
-    E[FAR_new] <= (n·p̂ + 1) / (n + 1).
+**Per-sample bound.** For a new run of exactly m scored samples,
 
-Proof sketch: let a* be the smallest level with at most c + m scores above it among all
-(n+1)·m scores, c = n·m·p̂ the calibration count above α. Then a* <= α (α itself leaves at
-most c + m above it, the new run adding at most m), so the new run's alarms at α are at most
-its alarms at a*; a* is a symmetric function of the n + 1 runs, so by exchangeability the
-new run holds on average 1/(n+1) of the at most c + m scores above a*: E[count] <= (c +
-m)/(n + 1), i.e. the bound above. The price of allowing arbitrary dependence inside a run is
-the "+1": a target t needs n >= (1 - t)/t runs (999 at 1e-3), which the batched closed-loop
-kernel makes cheap (short runs suffice; the new run must have the same length m).
-The guarantee is marginal (on average over calibration and new run), not conditional on
+    E[FAR_new] <= (c_max/m + 1) / (n + 1)     (c_max the design's fixed count).
+
+Proof sketch: let a* be the smallest level with at most c_max + m scores above it among
+all (n+1)·m scores. Then a* <= α (α leaves at most c_max calibration scores above it, the
+new run adding at most m), so the new run's alarms at α are at most its alarms at a*; a*
+is a symmetric function of the n + 1 runs (c_max does not depend on the data), so by
+exchangeability the new run holds on average 1/(n+1) of the at most c_max + m scores above
+a*: E[count] <= (c_max + m)/(n + 1). (The realised count c <= c_max, reported as p̂, does
+not enter: a bound written with it would not be symmetric.) A target t needs
+n >= (1 - t)/t runs (999 at 1e-3).
+
+**Per-run bound.** With c_max = 0 the bands are the calibration maximum: α = the largest
+run maximum of the n runs, and a new run alarms iff its own maximum exceeds all n others,
+so P(any false alarm in the new run) <= 1/(n + 1). The score is causal (sample k uses
+samples <= k only), so the same holds for every *prefix* of a run: the statement covers
+fault-free runs of any length up to L samples (`BandCalibration.covers`), started as the
+calibration runs were. It does not cover longer runs (their later samples were never
+calibrated), other engines or plants than the calibration closed loop, or sequences
+with faults.
+
+Both bounds are marginal (on average over calibration set and new run), not conditional on
 the calibration set; the FAR on fresh runs must still be measured and reported.
 """
 
@@ -51,9 +64,16 @@ class BandCalibration(eqx.Module):
     - `base`: the band shape that was scaled.
     - `scale`: α, dimensionless (1 = the base bands).
     - `target`: the per-sample false-alarm rate the bound is held to.
-    - `design_far`: p̂, the pooled per-sample FAR of the calibration runs at α.
-    - `bound`: (n·p̂ + 1)/(n + 1) >= E[FAR] of a new run (module docstring); <= `target`.
+    - `design_count`: c_max, the most calibration scores the design allows above α
+      (fixed before the data are seen).
+    - `design_far`: p̂, the realised pooled per-sample FAR of the calibration runs at α
+      (<= c_max/(n·m); reported, not used by the bound).
+    - `bound`: (c_max/m + 1)/(n + 1) >= E[FAR] of a new run of m scored samples (module
+      docstring); <= `target`.
+    - `run_bound`: 1/(n + 1) >= P(any false alarm in a new run of at most `run_length`
+      samples) when c_max = 0 (the bands are the calibration maximum), else `None`.
     - `n_runs`, `n_scored`: n, and m (scored samples per run).
+    - `warmup`: W, the samples at the start of each run that are not scored.
     - `n_consecutive`: the N of the detector the bound holds for.
     """
 
@@ -61,20 +81,65 @@ class BandCalibration(eqx.Module):
     base: Thresholds
     scale: float = eqx.field(static=True)
     target: float = eqx.field(static=True)
+    design_count: int = eqx.field(static=True)
     design_far: float = eqx.field(static=True)
     bound: float = eqx.field(static=True)
+    run_bound: float | None = eqx.field(static=True)
     n_runs: int = eqx.field(static=True)
     n_scored: int = eqx.field(static=True)
+    warmup: int = eqx.field(static=True)
     n_consecutive: int = eqx.field(static=True)
+
+    @property
+    def run_length(self) -> int:
+        """L = W + m, the run length in samples (from the run's first sample) the
+        calibration runs had: the longest run the statements cover."""
+        return self.warmup + self.n_scored
+
+    def covers(self, n_samples: int) -> bool:
+        """Whether the per-run statement covers a fault-free run of `n_samples` samples
+        (from its first sample, warm-up included): c_max = 0 and W < n_samples <= L."""
+        return self.run_bound is not None and self.warmup < int(n_samples) <= self.run_length
+
+    def statement(self, n_samples: int | None = None, dt: float | None = None) -> dict:
+        """What the bounds say, as a JSON-ready dict; with `n_samples`, whether they cover
+        a run of that length (and `dt` [s] to state lengths in seconds too)."""
+        L = self.run_length
+        out = {"per_run_bound": self.run_bound,
+               "per_run": (f"P(any false alarm in a fault-free run of at most {L} samples, "
+                           f"scored after {self.warmup}) <= 1/(n+1) = {self.run_bound:.3g}"
+                           if self.run_bound is not None else
+                           "none (the bands are not the calibration maximum)"),
+               "per_sample_bound": self.bound,
+               "per_sample": (f"E[per-sample FAR of a fault-free run of exactly {L} samples] "
+                              f"<= (c_max/m + 1)/(n+1) = {self.bound:.3g} with c_max = "
+                              f"{self.design_count}, m = {self.n_scored}, n = {self.n_runs}"),
+               "covered_run_samples": [self.warmup + 1, L],
+               "assumes": "the calibration closed loop (engine, ECU, noise model, schedule "
+                          "generator, start), independent seeds, no fault; marginal over "
+                          "calibration set and run"}
+        if dt is not None:
+            out["covered_run_s"] = [(self.warmup + 1) * float(dt), L * float(dt)]
+        if n_samples is not None:
+            n_samples = int(n_samples)
+            out["n_samples"] = n_samples
+            out["covered"] = self.covers(n_samples)
+            if not out["covered"]:
+                out["why_not"] = (
+                    f"the run has {n_samples} samples; the statements cover "
+                    f"{self.warmup + 1}..{L}" if self.run_bound is not None else
+                    "the bands are not the calibration maximum: no per-run statement")
+        return out
 
     def summary(self) -> dict:
         """A JSON-ready dict of the numbers and the statement of the bound."""
-        return {"scale": self.scale, "target_far": self.target, "design_far": self.design_far,
-                "bound": self.bound, "n_calibration_runs": self.n_runs,
-                "n_scored_per_run": self.n_scored, "n_consecutive": self.n_consecutive,
-                "statement": "E[per-sample FAR of a new fault-free run of the same length] <= "
-                             "(n*p_hat + 1)/(n + 1) for n exchangeable calibration runs "
-                             "(run-level split conformal; any dependence within a run)"}
+        return {"scale": self.scale, "target_far": self.target,
+                "design_count": self.design_count, "design_far": self.design_far,
+                "bound": self.bound, "run_bound": self.run_bound,
+                "n_calibration_runs": self.n_runs, "n_scored_per_run": self.n_scored,
+                "warmup": self.warmup, "run_length_samples": self.run_length,
+                "n_consecutive": self.n_consecutive,
+                "statement": self.statement()}
 
 
 def scale_thresholds(base: Thresholds, scale: float) -> Thresholds:
@@ -113,7 +178,9 @@ def conformal_bands(
 
     **Returns:**
 
-    A `BandCalibration`: the largest-FAR (narrowest) scale whose bound is <= `target`.
+    A `BandCalibration`: the narrowest scale whose per-sample bound, with the design's
+    fixed count c_max = floor((t·(n + 1) − 1)·m), is <= `target` (c_max = 0, the
+    calibration maximum, whenever n·t < 1 + 1/m, e.g. n = 1000 at t = 1e-3).
 
     **Raises:**
 
@@ -149,7 +216,9 @@ def conformal_bands(
                          "these residuals")
     c = int(np.sum(s > alpha))
     p_hat = c / (n * m)
-    bound = (n * p_hat + 1.0) / (n + 1.0)
+    bound = (c_max / m + 1.0) / (n + 1.0)  # the fixed design count, not the realised c
+    run_bound = 1.0 / (n + 1.0) if c_max == 0 else None
     return BandCalibration(thresholds=scale_thresholds(base, alpha), base=base, scale=alpha,
-                           target=target, design_far=p_hat, bound=bound, n_runs=n, n_scored=m,
+                           target=target, design_count=c_max, design_far=p_hat, bound=bound,
+                           run_bound=run_bound, n_runs=n, n_scored=m, warmup=int(warmup),
                            n_consecutive=int(n_consecutive))

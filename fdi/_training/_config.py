@@ -39,8 +39,11 @@ class TrainConfig:
     # fault-free calibration runs; with n >= (1 - t)/t = 999 no calibration score may exceed
     # the scale, so the bands are the calibration maximum
     n_calibration: int = 1000
-    n_holdout: int = 400  # fresh short fault-free runs that check the bound
-    short_samples: int = 400  # length of calibration, hold-out and classifier runs
+    n_holdout: int = 400  # fresh fault-free runs of the calibration length that check it
+    # length of the calibration and hold-out runs: the longest fault-free run (from its
+    # first sample) the per-run false-alarm statement covers
+    calibration_samples: int = 2070
+    short_samples: int = 400  # length of the classifier runs
     quantile: float = 0.999  # band shape: quantile of fault-free filtered residuals...
     margin: float = 0.1  # ...plus this relative margin
     n_shape: int = 3  # fault-free long runs that set the band shape
@@ -120,6 +123,7 @@ def data_roles(cfg: TrainConfig, seed: int, n_test: int) -> dict:
         "band scale (conformal calibration)":
             f"seeds {base + 10_000}..{base + 9_999 + cfg.n_calibration}",
         "bound check (hold-out)": f"seeds {base + 20_000}..{base + 19_999 + cfg.n_holdout}",
+        "calibration and hold-out run length": f"{cfg.calibration_samples} samples",
         "classifier training": f"seeds from {base + 40_000}",
         "classifier choice (variant, hidden units)": f"seeds from {base + 50_000}",
         "Table 4 sequences (headline, robustness)": f"seeds {base + 100}..{base + 99 + n_test}",

@@ -1,8 +1,9 @@
 """The scenarios of detector training and evaluation, and their closed-loop runs.
 
 A plan is a list of `(role, seed, faults, prbs_amplitude)`: long runs (model training,
-validation and test seeds, band-shape runs, then the evaluation sequences) and short runs
-(conformal calibration, hold-out, the classifier's training and validation runs).
+validation and test seeds, band-shape runs, then the evaluation sequences), short runs
+(the classifier's training and validation runs) and calibration runs (conformal
+calibration and hold-out, `calibration_samples` long).
 """
 
 from __future__ import annotations
@@ -40,10 +41,7 @@ def scenario_plans(cfg: TrainConfig, base: int, n_test: int):
         for j in range(cfg.unseen_seeds):
             long_plan.append((f"unseen:{kind}:{j}", base + 300 + 10 * i + j,
                               table4_faults(cfg.dt, mags, onset_shift=UNSEEN_SHIFT), 0.0))
-    short_plan = [(f"cal:{i}", base + 10_000 + i, healthy, 0.0)
-                  for i in range(cfg.n_calibration)]
-    short_plan += [(f"hold:{i}", base + 20_000 + i, healthy, 0.0)
-                   for i in range(cfg.n_holdout)]
+    short_plan = []
     for split, off in (("cls_train", 40_000), ("cls_val", 50_000)):
         k = 0
         for j in range(cfg.classifier_no_fault_runs):
@@ -58,6 +56,13 @@ def scenario_plans(cfg: TrainConfig, base: int, n_test: int):
                                                 mj.PAPER_MAGNITUDES[n] * f), 0.0))
                 k += 1
     return long_plan, short_plan
+
+
+def calibration_plan(cfg: TrainConfig, base: int):
+    """The fault-free runs of the band calibration and of its hold-out check."""
+    healthy = mj.no_faults()
+    return ([(f"cal:{i}", base + 10_000 + i, healthy, 0.0) for i in range(cfg.n_calibration)]
+            + [(f"hold:{i}", base + 20_000 + i, healthy, 0.0) for i in range(cfg.n_holdout)])
 
 
 def simulate_plan(params, controller, plan, n_samples: int, cfg: TrainConfig):

@@ -19,7 +19,7 @@ from ._bands import fit_bands
 from ._classify import fit_classifiers
 from ._config import TRAIN_STAGES, StageLog, TrainConfig
 from ._model import fit_model
-from ._plans import scenario_plans, simulate_plan
+from ._plans import calibration_plan, scenario_plans, simulate_plan
 
 
 class TrainedDetector(eqx.Module):
@@ -37,10 +37,11 @@ class TrainedDetector(eqx.Module):
       classifier, every variant by name, their record, and the chosen variant's name.
     - `plan`, `role`, `trajs`, `labels`: the long runs (plan rows, index by role name, the
       batched trajectories, per-sample class labels); `short_plan`, `srole`,
-      `labels_short`: the same for the short runs.
+      `labels_short`: the same for the short runs; `cal_plan`, `cal_role`: the same for
+      the fault-free calibration and hold-out runs (`calibration_samples` long).
     - `U`, `Y`: the long runs' inputs `(B, N, 2)` and measured outputs `(B, N, 4)`.
-    - `raw`, `filtered`, `raw_short`, `filtered_short`: residuals and filtered residuals of
-      every run under the trained model, `(B, N, 4)`.
+    - `raw`, `filtered`, `raw_short`, `filtered_short`, `raw_cal`, `filtered_cal`: residuals
+      and filtered residuals of every run under the trained model, `(B, N, 4)`.
     - `closed_loop`: the staircase start-up runs of the closed loop (steady and empty-film
       starts), a batched `mvem_jax.Trajectory` of two.
     """
@@ -67,12 +68,16 @@ class TrainedDetector(eqx.Module):
     short_plan: list
     srole: dict
     labels_short: np.ndarray
+    cal_plan: list
+    cal_role: dict
     U: Any
     Y: Any
     raw: np.ndarray
     filtered: np.ndarray
     raw_short: np.ndarray
     filtered_short: np.ndarray
+    raw_cal: np.ndarray
+    filtered_cal: np.ndarray
     closed_loop: Any
 
     @property
@@ -91,6 +96,27 @@ def _without_film(y0):
 
 
 _residual_batch = eqx.filter_jit(jax.vmap(diagnose, in_axes=(None, 0, 0)))
+_CHUNK = 250  # calibration runs simulated (and their residuals computed) per call
+
+
+def _simulate_io(P, ctrl, plan, n_samples, cfg):
+    """Inputs and measured outputs of a plan's runs, simulated in chunks (NumPy)."""
+    U, Y = [], []
+    for i in range(0, len(plan), _CHUNK):
+        t = simulate_plan(P, ctrl, plan[i:i + _CHUNK], n_samples, cfg)
+        U.append(np.asarray(inputs_of(t)))
+        Y.append(np.asarray(t.y_meas))
+        del t
+    return np.concatenate(U), np.concatenate(Y)
+
+
+def _residuals_io(det, U, Y):
+    raw, filt = [], []
+    for i in range(0, U.shape[0], _CHUNK):
+        d = _residual_batch(det, jnp.asarray(U[i:i + _CHUNK]), jnp.asarray(Y[i:i + _CHUNK]))
+        raw.append(np.asarray(d.raw))
+        filt.append(np.asarray(d.filtered))
+    return np.concatenate(raw), np.concatenate(filt)
 
 
 def train_detector(cfg: TrainConfig | None = None, seed: int = 0, *,
@@ -131,8 +157,11 @@ def train_detector(cfg: TrainConfig | None = None, seed: int = 0, *,
     long_plan, short_plan = scenario_plans(cfg, base, n_test)
     trajs = simulate_plan(P, ctrl, long_plan, cfg.n_samples, cfg)
     short = simulate_plan(P, ctrl, short_plan, cfg.short_samples, cfg)
+    cal_plan = calibration_plan(cfg, base)
+    Uc, Yc_meas = _simulate_io(P, ctrl, cal_plan, cfg.calibration_samples, cfg)
     role = {p[0]: i for i, p in enumerate(long_plan)}
     srole = {p[0]: i for i, p in enumerate(short_plan)}
+    crole = {p[0]: i for i, p in enumerate(cal_plan)}
     U, Y, Yc = inputs_of(trajs), trajs.y_meas, trajs.y_true
     Us, Ys = inputs_of(short), short.y_meas
     labels, slabels = np.asarray(trajs.label), np.asarray(short.label)
@@ -142,7 +171,7 @@ def train_detector(cfg: TrainConfig | None = None, seed: int = 0, *,
     y0s = jax.tree.map(lambda a, b: jnp.stack([a, b]), y0, _without_film(y0))
     cl = jax.vmap(lambda y: mj.simulate_closed_loop(P, ctrl, stair, y0=y))(y0s)
     st.done(f"{len(long_plan)} x {cfg.n_samples} + {len(short_plan)} x {cfg.short_samples} "
-            "samples")
+            f"+ {len(cal_plan)} x {cfg.calibration_samples} samples")
 
     st.start(TRAIN_STAGES[2])
     model, model_info = fit_model(cfg, U, Y, Yc, role, base)
@@ -157,12 +186,17 @@ def train_detector(cfg: TrainConfig | None = None, seed: int = 0, *,
     diag_s = _residual_batch(det0, Us, Ys)
     raw, filt = np.asarray(diag_all.raw), np.asarray(diag_all.filtered)
     raw_s, filt_s = np.asarray(diag_s.raw), np.asarray(diag_s.filtered)
+    raw_c, filt_c = _residuals_io(det0, Uc, Yc_meas)
+    del Uc, Yc_meas
     st.done()
 
     st.start(TRAIN_STAGES[4])
-    thresholds, quantile_bands, calib = fit_bands(cfg, filt, filt_s, role, srole)
+    thresholds, quantile_bands, calib = fit_bands(cfg, filt, filt_c, role, crole)
     st.done(f"scale {calib.scale:.3f}, design FAR {calib.design_far:.2e}, bound "
-            f"{calib.bound:.2e} <= target {cfg.target_far:g} ({calib.n_runs} runs)")
+            f"{calib.bound:.2e} <= target {cfg.target_far:g} ({calib.n_runs} runs of "
+            f"{calib.run_length} samples"
+            + (f"; P(any false alarm in a run) <= {calib.run_bound:.2e})"
+               if calib.run_bound is not None else ")"))
 
     st.start(TRAIN_STAGES[5])
     classifiers, comparison, chosen = fit_classifiers(cfg, srole, raw_s, slabels, base)
@@ -178,5 +212,6 @@ def train_detector(cfg: TrainConfig | None = None, seed: int = 0, *,
         quantile_bands=quantile_bands, calibration=calib, classifier=clf,
         classifiers=classifiers, classifier_comparison=comparison, classifier_chosen=chosen,
         plan=long_plan, role=role, trajs=trajs, labels=labels, short_plan=short_plan,
-        srole=srole, labels_short=slabels, U=U, Y=Y, raw=raw, filtered=filt, raw_short=raw_s,
-        filtered_short=filt_s, closed_loop=cl)
+        srole=srole, labels_short=slabels, cal_plan=cal_plan, cal_role=crole, U=U, Y=Y,
+        raw=raw, filtered=filt, raw_short=raw_s, filtered_short=filt_s, raw_cal=raw_c,
+        filtered_cal=filt_c, closed_loop=cl)

@@ -1,5 +1,6 @@
 """The `mvem-fdi` command line: calibrate, simulate and reproduce here, and the sub-commands
-registered by their own modules (sweep, design, bench, fit)."""
+registered by their own modules (sweep, design, bench, fit, robustness, train,
+diagnose)."""
 
 from __future__ import annotations
 
@@ -292,13 +293,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_simulate)
 
     # commands registered by their own modules
-    from . import bench, design, fit, robustness, sweep
+    from . import bench, design, diagnose, fit, robustness, sweep, train
 
     sweep.add_parser(sub)
     design.add_parser(sub)
     bench.add_parser(sub)
     fit.add_parser(sub)
     robustness.add_parser(sub)
+    train.add_parser(sub)
+    diagnose.add_parser(sub)
     _fill_help(sub)
     return p
 

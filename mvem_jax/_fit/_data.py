@@ -38,7 +38,7 @@ def read_log(path) -> dict[str, np.ndarray]:
     missing = [c for c in REQUIRED_COLUMNS if c not in header]
     if missing:
         raise ValueError(f"data: dataset {str(path)!r} is missing column(s) {missing}; "
-                         f"fitting needs {list(REQUIRED_COLUMNS)}")
+                         f"a log has {list(REQUIRED_COLUMNS)}")
     out: dict[str, np.ndarray] = {}
     for raw in reader.fieldnames or []:
         name = raw.strip()

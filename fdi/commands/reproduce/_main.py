@@ -100,12 +100,13 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results",
         per_seed_ng.append(summ(j, 0))
     ff = fdi.fault_free_far(alarm[n_test:2 * n_test], warmup=W)
     robust = fdi.robustness_block(per_seed, per_seed_ng, ff["per_run"])
-    # the bound's check: fresh short runs of the calibration length (not design data)
-    hold_idx = [tr.srole[f"hold:{i}"] for i in range(cfg.n_holdout)]
-    a_hold = _decide(det, tr.classifier, tr.raw_short[hold_idx], tr.filtered_short[hold_idx],
+    # the bounds' check: fresh runs of the calibration length (not design data)
+    hold_idx = [tr.cal_role[f"hold:{i}"] for i in range(cfg.n_holdout)]
+    a_hold = _decide(det, tr.classifier, tr.raw_cal[hold_idx], tr.filtered_cal[hold_idx],
                      tr.calibration.thresholds)[0]
     hold = fdi.fault_free_far(a_hold, warmup=W)
-    a_hold_q = _decide(det, tr.classifier, tr.raw_short[hold_idx], tr.filtered_short[hold_idx],
+    hold_runs = int(np.sum(np.any(a_hold[:, W:], axis=1)))
+    a_hold_q = _decide(det, tr.classifier, tr.raw_cal[hold_idx], tr.filtered_cal[hold_idx],
                        tr.quantile_bands)[0]
     # isolation on magnitudes and onsets no classifier saw, every classifier variant
     unseen, unseen_variants = {}, {}
@@ -172,6 +173,10 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results",
                        "calibration": dict(tr.calibration.summary(),
                                            far_holdout=hold["far"],
                                            n_holdout_runs=hold["n_runs"],
+                                           holdout_runs_with_alarm=hold_runs,
+                                           run_far_holdout=hold_runs / max(hold["n_runs"], 1),
+                                           covers_run_samples=tr.calibration.run_length,
+                                           covers_run_s=tr.calibration.run_length * cfg.dt,
                                            holdout_protocol="fresh fault-free runs of the "
                                            "calibration length, seeds no design step used"),
                        "comparison": band_cmp,

@@ -197,13 +197,24 @@ def _headline(w, m) -> None:
     w("## Headline numbers (fresh data only)\n")
     w(f"- **Fault-free FAR** {d['far_fault_free']:.2e} per sample "
       f"({d['far_fault_free_protocol']}); worst run {d['far_fault_free_worst_run']:.2e}.")
-    w(f"- **Band guarantee**: target {cal['target_far']:g}; bound E[FAR] ≤ (n·p̂ + 1)/(n + 1) "
-      f"= {cal['bound']:.2e} with n = {cal['n_calibration_runs']} calibration runs and "
-      f"design FAR p̂ = {cal['design_far']:.2e} (scale α = {cal['scale']:.3f} on the band "
-      f"shape); measured on {cal['n_holdout_runs']} fresh runs of the same length: "
-      f"**{cal['far_holdout']:.2e}**. The bound holds on average over calibration sets and "
-      "new runs of the calibration length, for any dependence between the samples of a run "
-      "(the runs are independent seeds); it is not conditional on this calibration set.")
+    run_b = cal.get("run_bound")
+    run_txt = (f"P(any false alarm in a fault-free run of at most {cal['run_length_samples']} "
+               f"samples) ≤ 1/(n + 1) = {run_b:.2e} (the bands are the calibration maximum); "
+               f"measured on {cal['n_holdout_runs']} fresh runs of that length: "
+               f"**{cal['holdout_runs_with_alarm']}** with a false alarm "
+               f"({cal['run_far_holdout']:.2e}). " if run_b is not None else
+               "no per-run statement (the bands are not the calibration maximum). ")
+    w(f"- **Band bounds** (run length {cal['run_length_samples']} samples, "
+      f"{cal['covers_run_s']:g} s): target {cal['target_far']:g}; per-sample bound "
+      f"E[FAR] ≤ (c_max/m + 1)/(n + 1) = {cal['bound']:.2e} with the design count "
+      f"c_max = {cal['design_count']}, n = {cal['n_calibration_runs']} calibration runs, "
+      f"m = {cal['n_scored_per_run']} scored samples (realised design FAR "
+      f"p̂ = {cal['design_far']:.2e}, scale α = {cal['scale']:.3f} on the band shape); "
+      f"measured on the fresh runs: **{cal['far_holdout']:.2e}**. " + run_txt +
+      "Both hold on average over calibration sets and new runs of the simulator's closed "
+      "loop, for any dependence between the samples of a run; they are not conditional on "
+      "this calibration set and do not reach longer runs, other engines or faulty "
+      "sequences.")
     w(f"- Paper sequence: FAR {d['false_alarm_rate']:.4f} at grace "
       f"{m['protocol']['grace_samples']}, **no-grace FAR {d['far_no_grace']:.4f}**; "
       f"**FIA {_fmt(m['isolation']['fia'])}**.")
@@ -272,7 +283,8 @@ def write_report(out: Path, cfg, m: dict, figs: dict) -> None:
       f"(eq. 16); alarm after {cfg.n_consecutive} consecutive samples outside a band. Band "
       f"shape: {m['thresholds']['shape']}. Band scale ({m['thresholds']['rule']} rule): "
       f"chosen on {cal['n_calibration_runs']} other fault-free runs of "
-      f"{cfg.short_samples} samples for a per-sample FAR target of {cal['target_far']:g} "
+      f"{cfg.calibration_samples} samples for a per-sample FAR target of "
+      f"{cal['target_far']:g} "
       "with the N-consecutive rule inside the score (run-level split conformal; "
       "`fdi._detection._conformal`).")
     w(f"- Scoring (docs/scoring.md): per-sample rates, warm-up {p['warmup_samples']} samples, "
