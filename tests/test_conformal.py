@@ -57,14 +57,18 @@ def test_detector_at_the_scale_is_the_design_far(n_consecutive):
     alarm = _alarms(e, cal.thresholds, n_consecutive)
     # the detector with the calibrated bands alarms on exactly the design FAR
     assert alarm[:, 10:].mean() == pytest.approx(cal.design_far, abs=1e-12)
-    # bound arithmetic: (n p + 1) / (n + 1) <= target, and p the largest allowed
+    # bound arithmetic with the design's fixed count c_max = floor((t (n + 1) - 1) m):
+    # (c_max / m + 1) / (n + 1) <= target, whatever the realised count
     n, m = 80, 110
-    assert cal.bound == pytest.approx((n * cal.design_far + 1) / (n + 1))
-    assert cal.bound <= 0.05
-    # the narrowest bands allowed: c_max = floor((t (n + 1) - 1) m) design exceedances
-    # (fewer only by ties of the held score, which repeats values over N samples)
     c, c_max = round(cal.design_far * n * m), int(np.floor((0.05 * (n + 1) - 1) * m))
+    assert cal.design_count == c_max
+    assert cal.bound == pytest.approx((c_max / m + 1) / (n + 1))
+    assert cal.bound <= 0.05
+    # the narrowest bands allowed: c_max design exceedances (fewer only by ties of the
+    # held score, which repeats values over N samples)
     assert c_max - 2 * n_consecutive <= c <= c_max
+    # not the calibration maximum: no per-run statement
+    assert cal.run_bound is None and not cal.covers(m + 10)
     # the bands are the base ones scaled about their centres
     np.testing.assert_allclose(np.asarray(cal.thresholds.upper - cal.thresholds.lower),
                                cal.scale * np.array([2.0, 3.0]))
@@ -90,3 +94,34 @@ def test_bound_holds_on_held_out_runs():
     q = fdi.thresholds_from_fault_free(_runs(rng, n_cal)[:, 10:], quantile=0.99, margin=0.0)
     a = _alarms(fresh, q, 2)
     assert a[:, 10:].mean() > target
+
+
+def test_per_run_statement_at_the_calibration_maximum():
+    # n = 19 runs at t = 0.05 leave c_max = 0: the bands are the calibration maximum and
+    # P(any false alarm in a new run of at most L samples) <= 1/(n + 1) = 0.05. Marginal
+    # over calibration set and run: a fresh calibration set and a fresh run per trial.
+    # The count over 400 trials must stay under the binomial 99.9 % point at the bound
+    # (35 at p = 0.05), below the 40 a two-fold violation would give on average; runs are
+    # scored as the detector scores them, also on a prefix (the statement covers it).
+    from scipy.stats import binom
+
+    rng = np.random.default_rng(3)
+    n, trials, W = 19, 400, 10
+    hits = hits_prefix = 0
+    for _ in range(trials):
+        cal = fdi.conformal_bands(BASE, _runs(rng, n), target=0.05, n_consecutive=2,
+                                  warmup=W)
+        assert cal.design_count == 0 and cal.run_bound == pytest.approx(1 / 20)
+        a = _alarms(_runs(rng, 1), cal.thresholds, 2)[0]
+        hits += bool(a[W:].any())
+        hits_prefix += bool(a[W:60].any())
+    limit = binom.ppf(0.999, trials, 1 / 20)
+    assert limit < 2 * trials / 20
+    assert hits <= limit and hits_prefix <= hits
+    # exchangeable and continuous: the rate is 1/(n + 1) itself, not far below it
+    assert hits >= binom.ppf(0.001, trials, 1 / 20)
+    assert cal.run_length == 120 and cal.covers(120) and cal.covers(11)
+    assert not cal.covers(121) and not cal.covers(10)
+    st = cal.statement(500, dt=0.1)
+    assert st["covered"] is False and "11..120" in st["why_not"]
+    assert st["covered_run_s"] == pytest.approx([1.1, 12.0])

@@ -22,6 +22,7 @@ import dataclasses
 import math
 from collections.abc import Mapping
 
+import equinox as eqx
 import numpy as np
 
 import mvem_jax as mj
@@ -33,6 +34,8 @@ from ._estimate import estimate_fault
 from ._log_checks import check_log, commission_samples
 
 COMMISSION_ADAPTATION = Adaptation(forgetting=0.999, hold_off=50, learn=0, p0=10.0)
+_diagnose = eqx.filter_jit(diagnose)
+_diagnose_adaptive = eqx.filter_jit(diagnose_adaptive)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,11 +150,11 @@ def diagnose_log(det: Detector, log: Mapping, *, dt: float = 0.1, commission_s: 
     if n_comm > 0:
         ad = Adaptation(adaptation.forgetting, adaptation.hold_off, n_comm, adaptation.p0,
                         adaptation.features)
-        d = diagnose_adaptive(det, ad, ua, ya)
+        d = _diagnose_adaptive(det, ad, ua, ya)
         frozen = np.asarray(d.frozen)
     else:
         ad = None
-        d = diagnose(det, ua, ya)
+        d = _diagnose(det, ua, ya)
         frozen = np.ones(t.shape[0], bool)
     alarm, decision = np.asarray(d.alarm), np.asarray(d.decision)
     events = log_events(alarm, decision, t, dt, merge_gap_s=merge_gap_s)
