@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import pickle
 import time
+from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -123,7 +125,12 @@ def main(argv=None):
     a = ap.parse_args(argv)
     det, meta = fdi.load_detector(a.detector)
     t0 = time.perf_counter()
-    logs = make_logs(a.engines)
+    cache = Path(a.out).with_suffix(".logs.pkl")
+    if cache.exists():
+        logs = pickle.loads(cache.read_bytes())
+    else:
+        logs = make_logs(a.engines)
+        cache.write_bytes(pickle.dumps(logs))
     print(f"{len(logs)} logs in {time.perf_counter() - t0:.0f} s", flush=True)
     res = {}
     runs = {"nominal (no commissioning)": None, **VARIANTS}
@@ -155,8 +162,7 @@ def main(argv=None):
            "dispersion": DISPERSION, "noise": "AR(1), phi 0.8, relative std 0.002",
            "detector_meta": meta, "results": res,
            "wall_s": time.perf_counter() - t0}
-    mj.write_json(mj.output_dir(__import__("pathlib").Path(a.out).parent) /
-                  __import__("pathlib").Path(a.out).name, out)
+    mj.write_json(mj.output_dir(Path(a.out).parent) / Path(a.out).name, out)
 
 
 if __name__ == "__main__":

@@ -163,6 +163,7 @@ def conformal_bands(
     target: float = 1e-3,
     n_consecutive: int = 1,
     warmup: int = 0,
+    per_run: bool = False,
 ) -> BandCalibration:
     """Scale `base` so that the N-consecutive band detector meets a per-sample FAR target
     with the finite-sample bound of the module docstring.
@@ -175,6 +176,8 @@ def conformal_bands(
     - `target`: t in (0, 1), the per-sample FAR the bound must not exceed.
     - `n_consecutive`: the detector's N (>= 1).
     - `warmup`: samples at the start of each run that are not scored (0 <= W < N).
+    - `per_run`: take the bands at the calibration maximum (c_max = 0) whatever the target
+      allows, so that the per-run statement holds (`run_bound` = 1/(n + 1)).
 
     **Returns:**
 
@@ -209,7 +212,7 @@ def conformal_bands(
     s = np.sort(np.asarray(score)[:, int(warmup):].ravel())[::-1]  # descending
     # the most calibration scores above α the bound allows: (c/m + 1)/(n + 1) <= t
     c_max = int(math.floor((target * (n + 1) - 1.0) * m + 1e-9))
-    c_max = min(max(c_max, 0), s.size - 1)
+    c_max = 0 if per_run else min(max(c_max, 0), s.size - 1)
     alpha = float(s[c_max])  # scores strictly above it: at most c_max (ties stay below)
     if not alpha > 0:
         raise ValueError("the calibration scores are not positive; the base bands do not fit "

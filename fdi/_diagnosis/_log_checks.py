@@ -29,17 +29,18 @@ class LogError(ValueError):
 
 
 def accepted_ranges(det: Detector) -> dict[str, tuple[float, float]]:
-    """Per column, the values the detector accepts: within half the training span of the
-    model's training range and within a factor 2 of it (a value in another unit, e.g. a
-    pressure in kPa or a speed in rad/s, falls outside)."""
+    """Per column, the values the detector accepts: within a factor 3 of the model's
+    training range, [lo/3, 3·hi] (a large sensor fault stays inside; a value in another
+    unit, e.g. a pressure in kPa, a speed in rad/s or a temperature in degrees C, falls
+    outside)."""
     out = {}
     for names, sc in ((INPUT_COLUMNS, det.model.u_scaler), (OUTPUT_COLUMNS,
                                                              det.model.y_scaler)):
         lo, hi = np.asarray(sc.lo, float), np.asarray(sc.hi, float)
         for name, a, b in zip(names, lo, hi):
             span = b - a
-            low = max(a - 0.5 * span, 0.5 * a) if a > 0 else a - 0.5 * span
-            high = min(b + 0.5 * span, 2.0 * b) if b > 0 else b + 0.5 * span
+            low = a / 3.0 if a > 0 else a - 2.0 * span
+            high = 3.0 * b if b > 0 else b + 2.0 * span
             out[name] = (float(low), float(high))
     return out
 

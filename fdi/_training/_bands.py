@@ -11,7 +11,9 @@ from ._config import TrainConfig
 
 def fit_bands(cfg: TrainConfig, filtered, filtered_cal, role: dict, cal_role: dict):
     """`(thresholds, quantile_bands, calibration)`: the bands the detector uses (by
-    `cfg.band_rule`), the quantile-rule bands, and the conformal calibration record.
+    `cfg.band_rule`), the quantile-rule bands, and the conformal calibration record (at
+    the calibration maximum: the per-run statement holds for runs of at most
+    `calibration_samples` samples).
 
     `filtered` holds the long runs (index by `role`), `filtered_cal` the calibration runs
     (index by `cal_role`, `cal:i`)."""
@@ -21,6 +23,6 @@ def fit_bands(cfg: TrainConfig, filtered, filtered_cal, role: dict, cal_role: di
                                                 margin=cfg.margin)
     cal_idx = [cal_role[f"cal:{i}"] for i in range(cfg.n_calibration)]
     calib = conformal_bands(quantile_bands, filtered_cal[cal_idx], target=cfg.target_far,
-                            n_consecutive=cfg.n_consecutive, warmup=W)
+                            n_consecutive=cfg.n_consecutive, warmup=W, per_run=True)
     thresholds = calib.thresholds if cfg.band_rule == "conformal" else quantile_bands
     return thresholds, quantile_bands, calib
