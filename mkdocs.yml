@@ -49,6 +49,7 @@ nav:
       - Fit engine parameters: howto/fitting.md
       - Benchmark: howto/benchmarking.md
       - Robustness and online adaptation: howto/robustness.md
+      - Diagnose a recorded log: howto/diagnose.md
   - Examples: examples.md
   - Against peers' code: peers.md
   - Reference:

@@ -37,9 +37,9 @@ N, DT, COMMISSION, DURATION, GRACE = 1500, 0.1, 60.0, 20.0, 5.0
 DISPERSION = {"V_i": 0.05, "m_at1": 0.03, "s_i": 0.03, "y_i": 0.03, "I_ac": 0.05,
               "k_b": 0.03, "eta_p": 0.02, "x_film": 0.15, "tau_f": 0.2}
 VARIANTS = {
-    "online, forgetting 0.999": fdi.Adaptation(forgetting=0.999, hold_off=50, p0=10.0),
-    "online, forgetting 1": fdi.Adaptation(forgetting=1.0, hold_off=50, p0=10.0),
-    "online, forgetting 0.9995": fdi.Adaptation(forgetting=0.9995, hold_off=50, p0=10.0),
+    "online, forgetting 0.999, hold-off 5 s": fdi.Adaptation(forgetting=0.999, hold_off=50),
+    "online, forgetting 1, hold-off 5 s": fdi.Adaptation(forgetting=1.0, hold_off=50),
+    "online, forgetting 0.999, hold-off 15 s": fdi.Adaptation(forgetting=0.999, hold_off=150),
 }
 
 

@@ -125,3 +125,16 @@ def test_per_run_statement_at_the_calibration_maximum():
     st = cal.statement(500, dt=0.1)
     assert st["covered"] is False and "11..120" in st["why_not"]
     assert st["covered_run_s"] == pytest.approx([1.1, 12.0])
+
+
+def test_per_run_takes_the_calibration_maximum():
+    rng = np.random.default_rng(4)
+    e = _runs(rng, 80)
+    cal = fdi.conformal_bands(BASE, e, target=0.05, n_consecutive=3, warmup=10, per_run=True)
+    assert cal.design_count == 0 and cal.design_far == 0.0
+    assert cal.run_bound == pytest.approx(1 / 81) and cal.bound == pytest.approx(1 / 81)
+    # the scale is the largest held score of the calibration runs: no run alarms at it
+    score = np.max([np.asarray(fdi.consecutive_score(r, BASE.lower, BASE.upper, 3))[10:]
+                    for r in e])
+    assert cal.scale == pytest.approx(score)
+    assert not _alarms(e, cal.thresholds, 3)[:, 10:].any()
