@@ -33,7 +33,9 @@ from ._adapt import Adaptation, diagnose_adaptive
 from ._estimate import estimate_fault
 from ._log_checks import check_log, commission_samples
 
-COMMISSION_ADAPTATION = Adaptation(forgetting=0.999, hold_off=50, learn=0, p0=10.0)
+# the adaptation after commissioning (its `learn` becomes the commissioning samples)
+COMMISSION_ADAPTATION = {"forgetting": 0.999, "hold_off": 50, "p0": 10.0,
+                         "features": "output_layer"}
 _diagnose = eqx.filter_jit(diagnose)
 _diagnose_adaptive = eqx.filter_jit(diagnose_adaptive)
 
@@ -122,7 +124,7 @@ def log_events(alarm, decision, time_s, dt: float, *, merge_gap_s: float = 1.0
 
 
 def diagnose_log(det: Detector, log: Mapping, *, dt: float = 0.1, commission_s: float = 0.0,
-                 adaptation: Adaptation = COMMISSION_ADAPTATION, merge_gap_s: float = 1.0
+                 adaptation: Adaptation | None = None, merge_gap_s: float = 1.0
                  ) -> LogDiagnosis:
     """Run the detector on a recorded log (module docstring).
 
@@ -132,7 +134,8 @@ def diagnose_log(det: Detector, log: Mapping, *, dt: float = 0.1, commission_s: 
       `mvem_jax.read_log`; other columns are ignored.
     - `commission_s` [s] (>= 0): the fault-free commissioning stretch at the log's start.
     - `adaptation`: the settings of the adaptation after commissioning (its `learn` is
-      replaced by the commissioning samples).
+      replaced by the commissioning samples); default `COMMISSION_ADAPTATION`
+      (forgetting 0.999, hold-off 50 samples, p0 10, output-layer features).
     - `merge_gap_s` [s]: alarm runs closer than this form one event.
 
     **Returns:** a `LogDiagnosis`. **Raises:** `LogError` (a `ValueError`) naming the
@@ -147,6 +150,8 @@ def diagnose_log(det: Detector, log: Mapping, *, dt: float = 0.1, commission_s: 
     n_comm = commission_samples(commission_s, dt)
     dtype = det.model.net.weights.dtype
     ua, ya = np.asarray(u, dtype), np.asarray(y, dtype)
+    if adaptation is None:
+        adaptation = Adaptation(**COMMISSION_ADAPTATION)
     if n_comm > 0:
         ad = Adaptation(adaptation.forgetting, adaptation.hold_off, n_comm, adaptation.p0,
                         adaptation.features)
