@@ -172,13 +172,16 @@ def diagnose_log(det: Detector, log: Mapping, *, dt: float = 0.1, commission_s: 
 
 def estimate_events(diag: LogDiagnosis, params: mj.EngineParams | None = None,
                     controller: mj.Controller | None = None, *, max_window_s: float = 10.0,
-                    ) -> list[dict | None]:
+                    end_trim_s: float = 1.5) -> list[dict | None]:
     """The size of each named event's fault by `estimate_fault` (start from the measured
-    outputs, the record's fuel command), with its 95 % interval; `None` for an `unknown`
-    event or one the estimate cannot be made for (too short, too near the log's start).
+    outputs, the record's fuel command, the onset profiled within 1 s of the alarm's
+    start), with its 95 % interval; `None` for an `unknown` event or one the estimate
+    cannot be made for (too short, too near the log's start).
 
     `params`, `controller`: the engine model and ECU (default: the nominal engine and the
-    paper's ECU); `max_window_s`: the fitted window is at most this long after the onset.
+    paper's ECU); the fitted window starts at the alarm and is at most `max_window_s`
+    long, and ends `end_trim_s` before the alarm does (the alarm outlasts the fault by
+    the residual filter's settling, about 1 s at μ = 0.9).
     """
     if params is None:
         params = mj.EngineParams()
@@ -192,12 +195,12 @@ def estimate_events(diag: LogDiagnosis, params: mj.EngineParams | None = None,
             continue
         end = ev.start_s + float(max_window_s)
         if ev.end_s is not None:
-            end = min(end, ev.end_s)
+            end = min(end, ev.end_s - float(end_trim_s))
         try:
             est = estimate_fault(params, controller, diag.u[:, 0], diag.y, ev.fault,
                                  ev.start_s, end, dt=diag.dt, t0=t0,
                                  fuel_kg_s=diag.u[:, 1], decisions=diag.decision,
-                                 start="measured")
+                                 start="measured", estimate_onset=True)
         except ValueError:
             out.append(None)
             continue
@@ -206,7 +209,8 @@ def estimate_events(diag: LogDiagnosis, params: mj.EngineParams | None = None,
             out.append(None)
             continue
         out.append({"magnitude": m, "std": s, "ci95": [m - 1.96 * s, m + 1.96 * s],
-                    "window_s": [ev.start_s, end], "converged": bool(est.success)})
+                    "onset_s": float(est.onset_s), "window_s": [ev.start_s, end],
+                    "converged": bool(est.success)})
     return out
 
 
