@@ -7,14 +7,25 @@ from __future__ import annotations
 import numpy as np
 
 
+def data_seeds(seed: int, n_extra: int) -> dict:
+    """The study's data seeds at base seed `seed` (`fdi.seed_roles(seed, "rbf_model")`):
+    `train`, `val`, `test` (one each) and `extra` (`n_extra` more test seeds)."""
+    import fdi
+
+    roles = fdi.seed_roles(seed, "rbf_model")
+    return {"train": roles["model_training"][0], "val": roles["model_selection"][0],
+            "test": roles["model_test"][0],
+            "extra": list(roles["model_test"][1:1 + n_extra]), "key": roles["keys"][0]}
+
+
 def make_data(cfg, seed: int) -> tuple[dict, list[str]]:
     """Simulate every data set of the study in one batch.
 
     **Arguments:**
 
     - `cfg`: the study's `Config` (samples, step, PRBS amplitude, noise, fault, extra seeds).
-    - `seed`: the data seeds are 1000·seed + 1 (train), + 2 (validation), + 3 (test and
-      test + fault), + 4, + 5, … (extra test seeds).
+    - `seed`: the base seed; the data seeds are the `rbf_model` study's in the seed
+      registry (`data_seeds`), shared with no other study.
 
     **Returns:** `(data, extra)`: `data` maps a data-set name ("train", "val", "test",
     "test_fault", "train_noisy" if `cfg.noisy_rows`, "test_extra:k") to its inputs and
@@ -29,17 +40,16 @@ def make_data(cfg, seed: int) -> tuple[dict, list[str]]:
 
     P = mj.EngineParams()
     ctrl = mj.Controller(mj.calibrate_feedforward(P), mj.PAPER_GAINS)
-    base = 1000 * int(seed)
+    seeds = data_seeds(seed, cfg.extra_test_seeds)
     a, b = cfg.fault_window
     fault = mj.make_faults({"speed_sensor": (cfg.fault_magnitude, (a - 0.5) * cfg.dt,
                                              (b - 0.5) * cfg.dt)})
     healthy = mj.no_faults()
-    plan = [("train", base + 1, healthy, 0.0), ("val", base + 2, healthy, 0.0),
-            ("test", base + 3, healthy, 0.0), ("test_fault", base + 3, fault, 0.0)]
+    plan = [("train", seeds["train"], healthy, 0.0), ("val", seeds["val"], healthy, 0.0),
+            ("test", seeds["test"], healthy, 0.0), ("test_fault", seeds["test"], fault, 0.0)]
     if cfg.noisy_rows:  # the same throttle realisation as "train", with sensor noise
-        plan.append(("train_noisy", base + 1, healthy, cfg.noise))
-    plan += [(f"test_extra:{k}", base + 4 + k, healthy, 0.0)
-             for k in range(cfg.extra_test_seeds)]
+        plan.append(("train_noisy", seeds["train"], healthy, cfg.noise))
+    plan += [(f"test_extra:{k}", s, healthy, 0.0) for k, s in enumerate(seeds["extra"])]
     batch = fdi.make_batch([p[1] for p in plan], [p[2] for p in plan], cfg.prbs_amplitude,
                            [p[3] for p in plan])
     trajs = fdi.run_scenarios(P, ctrl, batch, n_samples=cfg.n_samples, dt=cfg.dt)

@@ -140,11 +140,12 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/diff_diagnosis"
     # the detector's independent model, trained as `reproduce` does (healthy data, fuel
     # PRBS, noise; RLS, width scale, hidden units of its Config)
     t = time.perf_counter()
-    thr_tr, off_tr, rec_tr = record(jax.random.key(1000 * seed + 1), mj.no_faults(),
+    sr = fdi.seed_roles(seed, "diff_diagnosis")  # this study's own seeds
+    thr_tr, off_tr, rec_tr = record(jax.random.key(sr["model_training"][0]), mj.no_faults(),
                                     cfg.prbs_amplitude, cfg.noise)
     u_tr = jnp.stack([thr_tr, rec_tr.fuel_kg_s], axis=-1)
     model = fdi.fit_narx_rls(u_tr, rec_tr.y_meas, cfg.hidden, cfg.spec,
-                             key=jax.random.key(1000 * seed + 7), mu=cfg.rls_mu,
+                             key=jax.random.key(sr["keys"][0]), mu=cfg.rls_mu,
                              width_scale=cfg.width_scale, n_init=cfg.kmeans_restarts)
     det = fdi.Detector(model, fdi.Thresholds.symmetric(jnp.ones(4)), None, cfg.filter_mu)
     lap("independent model for the residuals", t)
@@ -174,7 +175,7 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/diff_diagnosis"
     # ----------------------------------------------------------- 2. estimation
     log("fault-size estimation")
     n_fresh = 1 if quick else 5
-    seeds_t4 = [1000 * seed + 100] + [50_000 + 1000 * seed + j for j in range(n_fresh)]
+    seeds_t4 = list(sr["table4"][:1 + n_fresh])
     rows = []
 
     def estimate_record(thr, off, rec, mags: dict, kind: str, rec_seed: int):
@@ -207,7 +208,7 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/diff_diagnosis"
     for j in range(n_mag):
         mags = {n: sweep[n][j] for n in mj.FAULT_NAMES}
         for r in range(n_sweep_seeds):
-            s = 70_000 + 1000 * seed + 10 * j + r
+            s = sr["robustness"][10 * j + r]
             thr, off, rec = record(jax.random.key(s), fdi.table4_faults(DT, mags))
             estimate_record(thr, off, rec, mags, "sweep", s)
     lap(f"magnitude sweeps ({n_mag} magnitudes x {n_sweep_seeds} seeds x 6 faults)", t)

@@ -75,7 +75,8 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/rbf_model",
     **Arguments:**
 
     - `quick`: a smoke-test configuration (fewer widths, sweep points, steps; < ~1 min).
-    - `seed`: the data seeds are 1000·seed + 1 (train), + 2 (validation), + 3 (test), …
+    - `seed`: the base seed; the data seeds are the study's own in `fdi.seed_roles(seed,
+      "rbf_model")` (`experiments._rbf_data.data_seeds`).
     - `out_dir`: output folder (created if missing).
     - `config`: overrides `Config()` / `Config.quick()`.
 
@@ -91,7 +92,7 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/rbf_model",
 
     import fdi
     import mvem_jax as mj
-    from experiments._rbf_data import make_data
+    from experiments._rbf_data import data_seeds, make_data
     from experiments._rbf_figures import fig_fault, fig_hidden, fig_outputs
     from experiments._rbf_rows import Table, figure_models, lag_reading_rows, metric_rows
     from experiments._rbf_scores import fault_response
@@ -107,19 +108,19 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/rbf_model",
 
     # ---- data: one compiled batch
     t = time.perf_counter()
-    base = 1000 * int(seed)
+    seeds = data_seeds(seed, cfg.extra_test_seeds)
     data, extra = make_data(cfg, seed)
     timings["data_s"] = time.perf_counter() - t
     say(f"data: {len(data)} closed-loop runs x {cfg.n_samples} samples "
         f"({timings['data_s']:.1f} s)")
 
-    key = jax.random.key(base + 7)
+    key = jax.random.key(seeds["key"])
     table = Table(data, extra, cfg, PAPER_TABLE5, say)
     rows, rows_by, models, grad_info = table.rows, table.rows_by, table.models, table.grad_info
 
     # ---- Table 5 variants, both lag readings, and the generalised-RBF row
     t = time.perf_counter()
-    say(f"Table 5 (free-run MAE, scaled, held-out seed {base + 3}); paper: "
+    say(f"Table 5 (free-run MAE, scaled, held-out seed {seeds['test']}); paper: "
         + " ".join(f"{o} {v}" for o, v in PAPER_TABLE5.items()))
     lag_reading_rows(table, key)
     if cfg.metric_row:
@@ -211,9 +212,9 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/rbf_model",
         "version": mj.__version__, "seed": int(seed), "quick": bool(quick),
         "config": dataclasses.asdict(cfg),
         "protocol": "free-run (independent) model on noise-free held-out data of another "
-                    f"seed ({base + 3}), outputs scaled by the training min/max (eq. 14); "
-                    f"train seed {base + 1} (noise-free, or {cfg.noise:.1%} noise for the "
-                    f"'noisy' rows), validation seed {base + 2} picks widths and gradient "
+                    f"seed ({seeds['test']}), outputs scaled by the training min/max (eq. 14); "
+                    f"train seed {seeds['train']} (noise-free, or {cfg.noise:.1%} noise for "
+                    f"the 'noisy' rows), validation seed {seeds['val']} picks widths and gradient "
                     "steps",
         "paper_table5": PAPER_TABLE5,
         "table5": rows,

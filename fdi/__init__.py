@@ -34,6 +34,7 @@ from ._narx import predict_dependent as predict_dependent
 from ._narx import predict_independent as predict_independent
 from ._train_grad import simulation_loss as simulation_loss
 from ._train_grad import train_narx_grad as train_narx_grad
+from ._fit_free_run import fit_free_run as fit_free_run
 from ._serialise import save_model as save_model
 from ._serialise import load_model as load_model
 
@@ -139,6 +140,9 @@ from ._scenarios import run_scenarios as run_scenarios
 from ._scenarios import run_scenarios_batched as run_scenarios_batched
 from ._scenarios import single_fault as single_fault
 from ._scenarios import table4_faults as table4_faults
+from ._seeds import seed_roles as seed_roles
+from ._seeds import role_seeds as role_seeds
+from ._seeds import seed_owner as seed_owner
 
 
 # one distribution (mvem-fdi) ships both packages: one version, read once by mvem_jax

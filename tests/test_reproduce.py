@@ -71,10 +71,15 @@ def test_headline_metrics_from_fresh_data(run):
     assert set(unseen) == {"half", "paper", "x1.5", "flipped", "large"}
     assert all(v["fia"] >= 0.8 for v in unseen.values())
     assert "paper (fixed magnitude, raw)" in iso["unseen_variants"]
-    # Table 5: a test seed no selection used
+    # Table 5: >= 3 test seeds no selection used, each the registry's Table 5 test role
     model = m["model"]
-    assert isinstance(model["selection_seeds"], list)
-    assert model["test_seed"] not in model["selection_seeds"]
+    assert isinstance(model["selection_seeds"], list) and len(model["test_seeds"]) >= 3
+    assert not set(model["test_seeds"]) & {*model["selection_seeds"], model["training_seed"]}
+    assert {fdi.seed_owner(s)[2] for s in model["test_seeds"]} == {"model_test"}
+    for o in ("speed", "pressure", "temperature", "afr"):
+        per = [d[o] for d in model["mae_scaled_per_seed"]]
+        assert model["mae_scaled"][o] == pytest.approx(np.mean(per))
+        assert model["mae_scaled_worst"][o] == pytest.approx(np.max(per))
 
 
 @slow
@@ -87,7 +92,8 @@ def test_metrics_json_has_the_documented_keys(run):
     assert {"afr_max_abs_error_settled", "first_step_overshoot_pct"} <= set(on_disk["closed_loop"])
     assert 37.0 <= on_disk["closed_loop"]["first_step_overshoot_pct"] <= 39.0
     model = on_disk["model"]
-    assert model["method"] == "rls" and model["hidden"] == 15
+    assert model["training"] in ("gradient_free_run", "rls") and model["hidden"] == 15
+    assert set(model["rls"]["mae_scaled"]) == {"speed", "pressure", "temperature", "afr"}
     assert set(model["mae_scaled"]) == {"speed", "pressure", "temperature", "afr"}
     # a stated MAE the RLS model reaches (noise-free held-out data, free run)
     assert all(v is not None and 0 < v < 0.02 for v in model["mae_scaled"].values())

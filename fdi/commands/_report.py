@@ -160,7 +160,8 @@ def write_figures(out, cfg, trajs, role, test_idx, diag, thresholds, model, tabl
     axs[0].set_title("Table 2")
     mae = metrics["model"]["mae_scaled"]
     x = np.arange(4)
-    axs[1].bar(x - 0.2, [mae[o] or np.nan for o in OUTPUTS], 0.4, label="ours (RLS)")
+    axs[1].bar(x - 0.2, [mae[o] or np.nan for o in OUTPUTS], 0.4,
+               label=f"ours ({metrics['model']['training']}, mean of test seeds)")
     axs[1].bar(x + 0.2, [PAPER_TABLE5[o] for o in OUTPUTS], 0.4, label="paper Table 5")
     axs[1].set_yscale("log")
     axs[1].set_xticks(x, OUTPUTS)
@@ -319,29 +320,40 @@ def write_report(out: Path, cfg, m: dict, figs: dict) -> None:
 
     w("## Table 5: model accuracy (free-run MAE, scaled)\n")
     mm = m["model"]
-    w(f"Model: `{mm['spec']}` lags, width factor ×{mm['width_scale']:g}, chosen on seed(s) "
-      f"{mm['selection_seeds']} among {len(mm['candidates'])} candidates; trained on "
-      f"{mm['training_data']}; every number below on the **test seed {mm['test_seed']}**, "
-      "which no selection step used; noise-free outputs unless the column says noisy.\n")
-    w("| output | ours (RLS, free run) | ours, one-step (dependent) | ours, noisy test data |"
+    rls = mm["rls"]
+    w(f"Model: `{mm['spec']}` lags, width factor ×{mm['width_scale']:g}, trained by "
+      f"**{mm['training']}** on {mm['training_data']} (seed {mm['training_seed']}); choices "
+      f"on seed(s) {mm['selection_seeds']}; every number below on the **test seeds "
+      f"{mm['test_seeds']}** ({len(mm['test_seeds'])}), which no selection step or study "
+      "used: the mean over them, and the worst seed; noise-free outputs unless the column "
+      "says noisy.\n")
+    w(f"| output | ours ({mm['training']}), mean | worst seed | RLS (`{rls['spec']}` "
+      f"×{rls['width_scale']:g}), mean | RLS worst | ours, one-step (dependent) | "
+      "ours, noisy test data |"
       + "".join(f" {k} |" for k in mm["variants"]) + " paper Table 5 |")
-    w("|---" * (5 + len(mm["variants"])) + "|")
+    w("|---" * (7 + len(mm["variants"])) + "|")
 
     def mf(v):
         return "diverged" if v is None else f"{v:.4f}"
 
     for o in OUTPUTS:
-        w(f"| {o} | {mf(mm['mae_scaled'][o])} | {mf(mm['mae_scaled_dependent'][o])} | "
-          f"{mf(mm['mae_scaled_noisy_test'][o])} |"
+        w(f"| {o} | {mf(mm['mae_scaled'][o])} | {mf(mm['mae_scaled_worst'][o])} | "
+          f"{mf(rls['mae_scaled'][o])} | {mf(rls['mae_scaled_worst'][o])} | "
+          f"{mf(mm['mae_scaled_dependent'][o])} | {mf(mm['mae_scaled_noisy_test'][o])} |"
           + "".join(f" {mf(v[o])} |" for v in mm["variants"].values())
           + f" {PAPER_TABLE5[o]} |")
     worse = [o for o in OUTPUTS if mm["mae_scaled"][o] is None
              or mm["mae_scaled"][o] > PAPER_TABLE5[o]]
     w(f"\n{mm['protocol']}. The paper's text gives the AFR MAE as 0.0029 in section 4.3 and "
       "0.029 in Table 5. "
-      + (f"Worse than the paper on: {', '.join(worse)}. " if worse else
-         "Every output is at or below the paper's figure. ")
-      + f"Why not the gradient-trained model: {mm['why_not_gradient_model']}.\n")
+      + (f"Worse than the paper (mean over the test seeds) on: {', '.join(worse)}. " if worse
+         else "Every output's mean is at or below the paper's figure. ") + "\n")
+    g = mm.get("gradient_free_run")
+    if g is not None:
+        w(f"Gradient training: {g['method']} from the RLS candidate `{g['start']['spec']}` "
+          f"×{g['start']['width_scale']:g}, horizons {g['horizons']} with "
+          f"{g['iterations']} iterations, Charbonnier scale {g['l1_scale']}, output weights "
+          f"{g['output_weights']}; kept iterate {g['best_iteration']} (validation seed).\n")
     w("| candidate (lags, width) | validation MAE speed / pressure / temperature / afr |")
     w("|---|---|")
     for c in mm["candidates"]:

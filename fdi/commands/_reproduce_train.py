@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ._reproduce_model import fit_model
+
 OUTPUTS = ("speed", "pressure", "temperature", "afr")
 # Magnitude factors (on Table 3's) of the classifier's training runs: both signs, never the
 # factors it is evaluated on (1/2, 1, 3/2, -1, 3). The leak only grows air (no negative leak).
@@ -37,6 +39,13 @@ class Config:
     linear: bool = True  # a linear tail y = Wφ + A·x + b (experiments/rbf_model.py: 3-5x
     #                      lower free-run MAE at 15 units; False = the paper's pure RBF)
     rls_mu: float = 1.0  # model RLS forgetting factor (the paper's 0.98 is reported too)
+    model_training: str = "gradient_free_run"  # or "rls" (the RLS candidate alone)
+    free_run_start: tuple[str, float] = ("i12_o12", 3.0)  # the RLS candidate LM starts from
+    free_run_horizons: tuple[int | None, ...] = (None,)  # fdi.fit_free_run schedule: one
+    free_run_iterations: tuple[int, ...] = (50,)  # free run over the record, 50 LM steps
+    free_run_l1_scale: float | None = None  # least squares (docs/howto/training.md)
+    free_run_output_weights: tuple[float, ...] | None = None
+    n_model_test: int = 3  # Table 5 test seeds (mean and worst reported)
     filter_mu: float = 0.9  # eq. 16 low-pass constant
     warmup: int = 50  # samples not scored at the start (filters and model settle)
     grace: int = 50  # fault-free samples after each fault not scored as false alarms
@@ -107,7 +116,8 @@ class Stages:
 
 
 STAGES = ("calibrate feed-forward table", "simulate closed-loop data (batched kernel)",
-          "train independent RBF model (RLS)", "residuals of every run",
+          "train independent RBF model (RLS, then LM through the free run)",
+          "residuals of every run",
           "bands from fault-free data (conformal)", "train fault classifiers",
           "detect and isolate test sequences", "score (docs/scoring.md)", "figures and report")
 
@@ -137,47 +147,43 @@ class Trained:
         self.__dict__.update(kw)
 
 
-def _spec(name: str):
-    import fdi
-
-    if name == "i12_o12":  # input lags 1-2, output lags 1-2 (experiments/rbf_model.py)
-        return fdi.RegressorSpec((1, 2), (1, 2))
-    return name
-
-
-def _plans(cfg: Config, base: int, n_test: int):
-    """The scenarios of the two batches: (role, seed, faults, prbs amplitude)."""
+def _plans(cfg: Config, seed: int, n_test: int):
+    """The scenarios of the two batches: (role, seed, faults, prbs amplitude), every seed
+    from its role's range in the seed registry (`fdi.seed_roles(seed)`)."""
     import fdi
     import mvem_jax as mj
 
+    sr = fdi.seed_roles(seed)
     healthy = mj.no_faults()
-    long_plan = [("train", base + 1, healthy, cfg.prbs_amplitude),
-                 ("val", base + 2, healthy, cfg.prbs_amplitude),
-                 ("test_model", base + 3, healthy, cfg.prbs_amplitude)]
-    long_plan += [(f"shape:{j}", base + 30 + j, healthy, 0.0) for j in range(cfg.n_shape)]
-    long_plan += [(f"test:{j}", base + 100 + j, fdi.table4_faults(cfg.dt), 0.0)
+    long_plan = [("train", sr["model_training"][0], healthy, cfg.prbs_amplitude),
+                 ("val", sr["model_selection"][0], healthy, cfg.prbs_amplitude)]
+    long_plan += [("test_model" + (f":{j}" if j else ""), sr["model_test"][j], healthy,
+                   cfg.prbs_amplitude) for j in range(cfg.n_model_test)]
+    long_plan += [(f"shape:{j}", sr["band_shape"][j], healthy, 0.0) for j in range(cfg.n_shape)]
+    long_plan += [(f"test:{j}", sr["table4"][j], fdi.table4_faults(cfg.dt), 0.0)
                   for j in range(n_test)]
-    long_plan += [(f"ff:{j}", base + 200 + j, healthy, 0.0) for j in range(n_test)]
+    long_plan += [(f"ff:{j}", sr["fault_free"][j], healthy, 0.0) for j in range(n_test)]
     for i, (kind, f) in enumerate(UNSEEN.items()):
         mags = {n: (m * f if (f > 0 or n != "air_leak") else m)
                 for n, m in mj.PAPER_MAGNITUDES.items()}
         for j in range(cfg.unseen_seeds):
-            long_plan.append((f"unseen:{kind}:{j}", base + 300 + 10 * i + j,
+            long_plan.append((f"unseen:{kind}:{j}", sr["unseen"][10 * i + j],
                               fdi.table4_faults(cfg.dt, mags, onset_shift=UNSEEN_SHIFT), 0.0))
-    short_plan = [(f"cal:{i}", base + 10_000 + i, healthy, 0.0)
+    short_plan = [(f"cal:{i}", sr["band_calibration"][i], healthy, 0.0)
                   for i in range(cfg.n_calibration)]
-    short_plan += [(f"hold:{i}", base + 20_000 + i, healthy, 0.0)
+    short_plan += [(f"hold:{i}", sr["holdout"][i], healthy, 0.0)
                    for i in range(cfg.n_holdout)]
-    for split, off in (("cls_train", 40_000), ("cls_val", 50_000)):
+    for split, role in (("cls_train", "classifier_training"),
+                        ("cls_val", "classifier_validation")):
         k = 0
         for j in range(cfg.classifier_no_fault_runs):
-            short_plan.append((f"{split}:no_fault:0:{j}", base + off + k, healthy, 0.0))
+            short_plan.append((f"{split}:no_fault:0:{j}", sr[role][k], healthy, 0.0))
             k += 1
         for n in mj.FAULT_NAMES:
             for f in (*TRAIN_FACTORS, 1.0):
                 if n == "air_leak" and f < 0:
                     continue
-                short_plan.append((f"{split}:{n}:{f}:0", base + off + k,
+                short_plan.append((f"{split}:{n}:{f}:0", sr[role][k],
                                    fdi.single_fault(n, cfg.classifier_onset, cfg.dt,
                                                     mj.PAPER_MAGNITUDES[n] * f), 0.0))
                 k += 1
@@ -219,7 +225,7 @@ def train(cfg: Config, seed: int = 0, stages: Stages | None = None, n_test: int 
     
     st = stages or Stages(STAGES, verbose=False)
     P = mj.EngineParams()
-    base = 1000 * int(seed)
+    sr = fdi.seed_roles(seed)
 
     st.start(STAGES[0])
     table = mj.calibrate_feedforward(P)
@@ -227,7 +233,7 @@ def train(cfg: Config, seed: int = 0, stages: Stages | None = None, n_test: int 
     st.done()
 
     st.start(STAGES[1])
-    long_plan, short_plan = _plans(cfg, base, n_test)
+    long_plan, short_plan = _plans(cfg, seed, n_test)
     trajs = _simulate(P, ctrl, long_plan, cfg.n_samples, cfg)
     short = _simulate(P, ctrl, short_plan, cfg.short_samples, cfg)
     role = {p[0]: i for i, p in enumerate(long_plan)}
@@ -244,63 +250,12 @@ def train(cfg: Config, seed: int = 0, stages: Stages | None = None, n_test: int 
             "samples")
 
     st.start(STAGES[2])
-    i_tr, i_val, i_te = role["train"], role["val"], role["test_model"]
-    key = jax.random.key(base + 7)
-
-    def fit(spec="paper_text", ws=5.0, mu=cfg.rls_mu, linear=cfg.linear):
-        # noise-free training data (y_true), as the paper's MVEM data
-        return fdi.fit_narx_rls(U[i_tr], Yc[i_tr], cfg.hidden, _spec(spec), key=key, mu=mu,
-                                width_scale=ws, n_init=cfg.kmeans_restarts, linear=linear)
-
-    def mae(m, i, y=Yc, dependent=False):
-        pred = (fdi.predict_dependent(m, U[i], y[i]) if dependent
-                else fdi.predict_independent(m, U[i], y[i]))
-        lo, hi = np.asarray(m.y_scaler.lo), np.asarray(m.y_scaler.hi)
-        err = np.abs(np.asarray(pred - y[i]))[m.max_lag:] / (hi - lo)
-        mean = err.mean(0)
-        # a free run that left the data's range has diverged: say so, not a huge number
-        return {o: (float(v) if np.isfinite(v) and v < 1.0 else None)
-                for o, v in zip(OUTPUTS, mean)}
-
-    def score(d):
-        return float(np.mean(list(d.values()))) if None not in d.values() else np.inf
-
-    cands = {}
-    for spec, ws in cfg.model_candidates:
-        m = fit(spec, ws)
-        cands[(spec, ws)] = (m, mae(m, i_val))
-    (spec_c, ws_c), (model, _) = min(cands.items(), key=lambda kv: score(kv[1][1]))
-    model_info = {"method": "rls", "hidden": cfg.hidden, "spec": spec_c, "rls_mu": cfg.rls_mu,
-                  "linear_tail": cfg.linear, "width_scale": ws_c,
-                  "training_data": "noise-free (y_true of the training seed), as the paper's "
-                                   "MVEM data",
-                  "selection_seeds": [base + 2], "test_seed": base + 3,
-                  "candidates": [{"spec": sp, "width_scale": w,
-                                  "mae_scaled_validation": v[1]}
-                                 for (sp, w), v in cands.items()],
-                  "mae_scaled": mae(model, i_te),
-                  "mae_scaled_noisy_test": mae(model, i_te, Y),
-                  "mae_scaled_dependent": mae(model, i_te, dependent=True),
-                  "protocol": "free-run (independent) model on noise-free data of the test "
-                              "seed, which no selection step used; outputs scaled by the "
-                              "training min/max (eq. 14); the lags and width factor were "
-                              "chosen on the validation seed"}
-    variants = {}
-    if cfg.compare_paper_settings:
-        variants["pure RBF (no linear tail)"] = mae(fit(spec_c, ws_c, linear=False), i_te)
-        variants["paper design (pure RBF, mu=0.98, width x1)"] = mae(
-            fdi.fit_narx_rls(U[i_tr], Yc[i_tr], cfg.hidden, "paper_text", key=key, mu=0.98,
-                             n_init=cfg.kmeans_restarts), i_te)
-        variants["16 inputs (paper_16)"] = mae(fit("paper_16", ws_c), i_te)
-    model_info["variants"] = variants
-    model_info["why_not_gradient_model"] = (
-        "the most accurate 15-unit model (experiments.rbf_model, i12_o12/grad_metric_linear: "
-        "40 000 Adam steps through the free run, about 3 min on a CPU core) does not fit the "
-        "120-s budget of this command; its RLS start (i12_o12, linear tail) is among the "
-        "candidates above")
-    st.done(f"{spec_c} x{ws_c:g}: test-seed MAE " + ", ".join(
-        f"{k} {v:.4f}" if v is not None else f"{k} diverged"
-        for k, v in model_info["mae_scaled"].items()))
+    model, model_info = fit_model(cfg, U, Yc, Y, role, {p[0]: p[1] for p in long_plan},
+                                  jax.random.key(sr["keys"][0]))
+    st.done(f"{model_info['training']}, {model_info['spec']} x{model_info['width_scale']:g}: "
+            f"MAE over {cfg.n_model_test} test seeds " + ", ".join(
+                f"{k} {v:.4f}" if v is not None else f"{k} diverged"
+                for k, v in model_info["mae_scaled"].items()))
 
     st.start(STAGES[3])
     det0 = fdi.Detector(model, fdi.Thresholds.symmetric(jnp.ones(4)), None, cfg.filter_mu,
@@ -341,7 +296,7 @@ def train(cfg: Config, seed: int = 0, stages: Stages | None = None, n_test: int 
             y.append(slabels[i, W:])
         return np.concatenate(x), np.concatenate(y)
 
-    k_cls = jax.random.key(base + 8)
+    k_cls = jax.random.key(sr["keys"][1])
     val_xy = cls_data("cls_val", False)
     classifiers, comparison = {}, {}
     for name, feats, paper_only in (("paper (fixed magnitude, raw)", "raw", True),
@@ -384,21 +339,34 @@ def eqx_filter_jit_vmap_diagnose():
 
 
 def _data_roles(cfg: Config, seed: int, n_test: int) -> dict:
-    base = 1000 * int(seed)
+    import fdi
+    import mvem_jax as mj
+
+    sr = fdi.seed_roles(seed)
+
+    def seeds(role, n):
+        r = sr[role]
+        return f"seed {r[0]}" if n == 1 else f"seeds {r[0]}..{r[n - 1]}"
+
+    n_cls = cfg.classifier_no_fault_runs + sum(
+        1 for n in mj.FAULT_NAMES for f in (*TRAIN_FACTORS, 1.0) if not (n == "air_leak" and f < 0))
     return {
-        "model training": f"seed {base + 1} (noise-free outputs)",
-        "model selection (lags, width factor)": f"seed {base + 2}",
-        "Table 5 MAE (test)": f"seed {base + 3}",
-        "band shape (quantile rule)": f"seeds {base + 30}..{base + 29 + cfg.n_shape}",
-        "band scale (conformal calibration)":
-            f"seeds {base + 10_000}..{base + 9_999 + cfg.n_calibration}",
-        "bound check (hold-out)": f"seeds {base + 20_000}..{base + 19_999 + cfg.n_holdout}",
-        "classifier training": f"seeds from {base + 40_000}",
-        "classifier choice (variant, hidden units)": f"seeds from {base + 50_000}",
-        "Table 4 sequences (headline, robustness)": f"seeds {base + 100}..{base + 99 + n_test}",
-        "fault-free FAR": f"seeds {base + 200}..{base + 199 + n_test}",
-        "unseen magnitudes and onsets": f"seeds from {base + 300}",
-        "note": "no choice was made on the Table 4, fault-free, hold-out or unseen seeds",
+        "model training": seeds("model_training", 1) + " (noise-free outputs)",
+        "model selection (lags, width factor, LM stopping point)": seeds("model_selection", 1),
+        "Table 5 MAE (test)": seeds("model_test", cfg.n_model_test),
+        "band shape (quantile rule)": seeds("band_shape", cfg.n_shape),
+        "band scale (conformal calibration)": seeds("band_calibration", cfg.n_calibration),
+        "bound check (hold-out)": seeds("holdout", cfg.n_holdout),
+        "classifier training": seeds("classifier_training", n_cls),
+        "classifier choice (variant, hidden units)": seeds("classifier_validation", n_cls),
+        "Table 4 sequences (headline, robustness)": seeds("table4", max(n_test, 1)),
+        "fault-free FAR": seeds("fault_free", max(n_test, 1)),
+        "unseen magnitudes and onsets": f"seeds from {sr['unseen'][0]}",
+        "fit keys (K-means, classifier)": seeds("keys", 2),
+        "registry": f"fdi.seed_roles({int(seed)}): every role of every study and base seed "
+                    "has its own range, shared with no other",
+        "note": "no choice was made on the Table 5 test, Table 4, fault-free, hold-out or "
+                "unseen seeds",
     }
 
 

@@ -94,10 +94,11 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/detector_design
 
     per_cell, n_free = (1, 6) if quick else (3, 24)
     sets = {}
-    for role, base, k in (("validation", 50_000, 1), ("held_out", 60_000, 2)):
+    for role, k in (("validation", 1), ("held_out", 2)):
         t0 = time.perf_counter()
-        rows, trajs = _sweep(tr.params, tr.controller, cfg, base + 1000 * seed,
-                             per_cell * k, n_free * k, quick)
+        rows, trajs = _sweep(tr.params, tr.controller, cfg,
+                             fdi.seed_roles(seed, "design")[role][0], per_cell * k,
+                             n_free * k, quick)
         ok = np.asarray(trajs.ok)
         if not ok.all():
             raise RuntimeError(f"{role}: closed loop failed for scenarios "

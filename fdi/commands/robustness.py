@@ -299,7 +299,7 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/robustness",
     P0 = mj.EngineParams()
     ctrl = mj.Controller(mj.calibrate_feedforward(P0), mj.PAPER_GAINS)
     fns = _detectors(det, cfg)
-    root = jax.random.key(int(seed))
+    root = jax.random.key(fdi.seed_roles(seed, "robustness")["robustness"][0])
     k_fleet = jax.random.fold_in(root, _TAG_FLEET)
     n = cfg.n_engines
     steps = [("level", lv) for lv in DISPERSION_LEVELS] + [("mismatch", m) for m in MISMATCHES]
