@@ -12,8 +12,8 @@ from jax.flatten_util import ravel_pytree
 from synthetic_system import dataset, scaled_mae
 
 import fdi
-from fdi import _fit_free_run as F
-from fdi._rbf import with_metric
+from fdi._models import _fit_free_run as F
+from fdi._models._rbf import with_metric
 
 ALL = ("weights", "bias", "linear", "widths", "centres")
 
@@ -73,10 +73,12 @@ def test_fit_matches_scipy_least_squares_on_a_tiny_model():
                                        xtol=1e-15, ftol=1e-15, gtol=1e-15)
     ours = ravel_pytree(F._groups(fitted.net, groups))[0]
     n_res = data.target.size
+    assert float(rec.loss[-1]) < float(jnp.mean(res(theta0) ** 2))  # below its RLS start
     assert float(rec.loss[-1]) == pytest.approx(2 * ref.cost / n_res, rel=1e-8)
     np.testing.assert_allclose(ours, ref.x, rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_fit_lowers_the_free_run_error_of_its_rls_start():
     (u, y), (u_v, y_v), (u_t, y_t) = dataset(600, 0), dataset(300, 1), dataset(300, 2)
     m0 = fdi.fit_narx_rls(u, y, 6, key=jax.random.key(0), mu=1.0, width_scale=3.0,
