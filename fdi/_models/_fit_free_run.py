@@ -373,7 +373,10 @@ def fit_free_run(
       |r| ≫ ε and quadratic below ε, by LM on the residuals sign(r)·√(√(r² + ε²) − ε).
     - `acceleration`: add the geodesic acceleration (module docstring) to each step.
 
-    **Returns:** `(fitted_model, record)`, the record a [`FreeRunFit`][].
+    **Returns:** `(fitted_model, record)`; the record (an `eqx.Module`) has, per
+    iteration, `loss` (training loss after it), `validation` (the kept iterate's score),
+    `horizon`, `damping` (λ) and `accepted` (1 where the step was kept), and
+    `start_validation` and `best_iteration` (0 = the start was kept).
     """
     bad = [t for t in train if t not in PARAMETER_GROUPS]
     if bad or not train:
