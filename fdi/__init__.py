@@ -33,6 +33,7 @@ from ._models._narx import predict_dependent as predict_dependent
 from ._models._narx import predict_independent as predict_independent
 from ._models._train_grad import simulation_loss as simulation_loss
 from ._models._train_grad import train_narx_grad as train_narx_grad
+from ._models._fit_free_run import fit_free_run as fit_free_run
 from ._models._sidecar import SavedFileNotFoundError as SavedFileNotFoundError
 from ._models._sidecar import SavedFormatError as SavedFormatError
 from ._models._serialise import save_model as save_model
@@ -159,6 +160,9 @@ from ._scenarios import single_fault as single_fault
 from ._scenarios import stack_faults as stack_faults
 from ._scenarios import TABLE4_WINDOW as TABLE4_WINDOW
 from ._scenarios import table4_faults as table4_faults
+from ._seeds import seed_roles as seed_roles
+from ._seeds import role_seeds as role_seeds
+from ._seeds import seed_owner as seed_owner
 
 # --- training a whole detector (the one `mvem-fdi reproduce`, `train` and sweeps use)
 from ._training._config import PAPER_TABLE5 as PAPER_TABLE5

@@ -29,11 +29,11 @@ def _classifier_data(srole: dict, raw_short, labels_short, split: str, paper_onl
     return np.concatenate(x), np.concatenate(y)
 
 
-def fit_classifiers(cfg: TrainConfig, srole: dict, raw_short, labels_short, base: int):
+def fit_classifiers(cfg: TrainConfig, srole: dict, raw_short, labels_short, key_seed: int):
     """`(classifiers, comparison, chosen)`: every variant by name, their record, and the
-    name of the one with the best validation accuracy."""
+    name of the one with the best validation accuracy; `key_seed` seeds the centres."""
     W = cfg.warmup
-    k_cls = jax.random.key(base + 8)
+    k_cls = jax.random.key(key_seed)
     val_xy = _classifier_data(srole, raw_short, labels_short, "cls_val", False, W)
     classifiers, comparison = {}, {}
     for name, feats, paper_only in (("paper (fixed magnitude, raw)", "raw", True),

@@ -5,6 +5,10 @@ from __future__ import annotations
 import dataclasses
 import time
 
+import mvem_jax as mj
+
+from .._seeds import seed_roles
+
 # Magnitude factors (on Table 3's) of the classifier's training runs: both signs, never the
 # factors it is evaluated on (1/2, 1, 3/2, -1, 3). The leak only grows air (no negative leak).
 TRAIN_FACTORS = (-2.5, -1.25, -0.75, -0.35, 0.35, 0.75, 1.25, 2.5)
@@ -30,6 +34,13 @@ class TrainConfig:
         ("i12_o12", 3.0))  # (lags, width factor); i12_o12 x5, x8 diverge in the free run
     linear: bool = True  # a linear tail y = Wφ + A·x + b (False = the paper's pure RBF)
     rls_mu: float = 1.0  # model RLS forgetting factor (the paper's 0.98 is reported too)
+    model_training: str = "gradient_free_run"  # or "rls" (the RLS candidate alone)
+    free_run_start: tuple[str, float] = ("i12_o12", 3.0)  # the RLS candidate LM starts from
+    free_run_horizons: tuple[int | None, ...] = (None,)  # fdi.fit_free_run schedule: one
+    free_run_iterations: tuple[int, ...] = (80,)  # free run over the record, 80 LM steps
+    free_run_l1_scale: float | None = 1e-3  # Charbonnier ε: the loss ≈ the MAE Table 5 scores
+    free_run_output_weights: tuple[float, ...] | None = None
+    n_model_test: int = 3  # Table 5 test seeds (mean and worst reported)
     filter_mu: float = 0.9  # eq. 16 low-pass constant
     warmup: int = 50  # samples not scored at the start (filters and model settle)
     grace: int = 50  # fault-free samples after each fault not scored as false alarms
@@ -74,6 +85,13 @@ class TrainConfig:
                              f"{self.out_of_range_seeds!r}")
         if not 0.0 < self.unknown_share < 0.5:
             raise ValueError(f"unknown_share must be in (0, 0.5), got {self.unknown_share!r}")
+        if self.model_training not in ("gradient_free_run", "rls"):
+            raise ValueError(f"model_training must be 'gradient_free_run' or 'rls', got "
+                             f"{self.model_training!r}")
+        if isinstance(self.n_model_test, bool) or not isinstance(self.n_model_test, int) \
+                or not 1 <= self.n_model_test <= 100:
+            raise ValueError(f"n_model_test must be an integer in [1, 100], got "
+                             f"{self.n_model_test!r}")
 
     @property
     def spec(self) -> str:
@@ -96,7 +114,8 @@ class TrainConfig:
 
 
 TRAIN_STAGES = ("calibrate feed-forward table", "simulate closed-loop data (batched kernel)",
-                "train independent RBF model (RLS)", "residuals of every run",
+                "train independent RBF model (RLS, then LM through the free run)",
+                "residuals of every run",
                 "bands from fault-free data (conformal)", "train fault classifiers")
 
 
@@ -127,27 +146,37 @@ class StageLog:
 
 
 def data_roles(cfg: TrainConfig, seed: int, n_test: int) -> dict:
-    """Which seeds each data role draws (as written into `metrics.json`)."""
-    base = 1000 * int(seed)
+    """Which seeds each data role draws (as written into `metrics.json`): the `reproduce`
+    study's ranges of the seed registry (`fdi.seed_roles(seed)`)."""
+    sr = seed_roles(seed)
+
+    def seeds(role, n):
+        r = sr[role]
+        return f"seed {r[0]}" if n == 1 else f"seeds {r[0]}..{r[n - 1]}"
+
+    n_cls = cfg.classifier_no_fault_runs + sum(
+        1 for n in mj.FAULT_NAMES for f in (*TRAIN_FACTORS, 1.0)
+        if not (n == "air_leak" and f < 0))
     return {
-        "model training": f"seed {base + 1} (noise-free outputs)",
-        "model selection (lags, width factor)": f"seed {base + 2}",
-        "Table 5 MAE (test)": f"seed {base + 3}",
-        "band shape (quantile rule)": f"seeds {base + 30}..{base + 29 + cfg.n_shape}",
-        "band scale (conformal calibration)":
-            f"seeds {base + 10_000}..{base + 9_999 + cfg.n_calibration}",
-        "bound check (hold-out)": f"seeds {base + 20_000}..{base + 19_999 + cfg.n_holdout}",
+        "model training": seeds("model_training", 1) + " (noise-free outputs)",
+        "model selection (lags, width factor, LM stopping point)": seeds("model_selection", 1),
+        "Table 5 MAE (test)": seeds("model_test", cfg.n_model_test),
+        "band shape (quantile rule)": seeds("band_shape", cfg.n_shape),
+        "band scale (conformal calibration)": seeds("band_calibration", cfg.n_calibration),
+        "bound check (hold-out)": seeds("holdout", cfg.n_holdout),
         "calibration and hold-out run length": f"{cfg.calibration_samples} samples",
-        "classifier training": f"seeds from {base + 40_000}",
-        "classifier choice (variant, hidden units)": f"seeds from {base + 50_000}",
-        "Table 4 sequences (headline, robustness)": f"seeds {base + 100}..{base + 99 + n_test}",
-        "fault-free FAR": f"seeds {base + 200}..{base + 199 + n_test}",
-        "unseen magnitudes and onsets": f"seeds from {base + 300}",
-        "out-of-range magnitudes and fault shapes":
-            f"seeds {base + 60_000} + 10 x kind + 0..{cfg.out_of_range_seeds - 1}",
+        "classifier training": seeds("classifier_training", n_cls),
+        "classifier choice (variant, hidden units)": seeds("classifier_validation", n_cls),
+        "Table 4 sequences (headline, robustness)": seeds("table4", max(n_test, 1)),
+        "fault-free FAR": seeds("fault_free", max(n_test, 1)),
+        "unseen magnitudes and onsets": f"seeds from {sr['unseen'][0]}",
+        "fit keys (K-means, classifier)": seeds("keys", 2),
+        "out-of-range magnitudes and fault shapes": f"seeds from {sr['extra'][0]}",
         "unknown-rule threshold": "the classifier-choice (validation) runs",
-        "note": "no choice was made on the Table 4, fault-free, hold-out, unseen or "
-                "out-of-range seeds",
+        "registry": f"fdi.seed_roles({int(seed)}): every role of every study and base seed "
+                    "has its own range, shared with no other",
+        "note": "no choice was made on the Table 5 test, Table 4, fault-free, hold-out or "
+                "unseen or out-of-range seeds",
     }
 
 # The paper's Table 5: free-run MAE of its 15-unit independent model, outputs scaled to [0, 1]

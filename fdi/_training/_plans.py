@@ -21,6 +21,7 @@ from .._scenarios import (
     single_fault,
     table4_faults,
 )
+from .._seeds import seed_roles
 from ._config import TRAIN_FACTORS, UNSEEN, UNSEEN_SHIFT, TrainConfig
 
 # The out-of-range sequences (`out_of_range_faults`), as data.
@@ -98,48 +99,54 @@ def model_spec(name: str):
     return name
 
 
-def scenario_plans(cfg: TrainConfig, base: int, n_test: int):
-    """The scenarios of the two batches: `(long_plan, short_plan)`."""
+def scenario_plans(cfg: TrainConfig, seed: int, n_test: int):
+    """The scenarios of the two batches: `(long_plan, short_plan)`, every seed from its
+    role's range of the seed registry (`fdi.seed_roles(seed)`, the `reproduce` study)."""
+    sr = seed_roles(seed)
     healthy = mj.no_faults()
-    long_plan = [("train", base + 1, healthy, cfg.prbs_amplitude),
-                 ("val", base + 2, healthy, cfg.prbs_amplitude),
-                 ("test_model", base + 3, healthy, cfg.prbs_amplitude)]
-    long_plan += [(f"shape:{j}", base + 30 + j, healthy, 0.0) for j in range(cfg.n_shape)]
-    long_plan += [(f"test:{j}", base + 100 + j, table4_faults(cfg.dt), 0.0)
+    long_plan = [("train", sr["model_training"][0], healthy, cfg.prbs_amplitude),
+                 ("val", sr["model_selection"][0], healthy, cfg.prbs_amplitude)]
+    long_plan += [("test_model" + (f":{j}" if j else ""), sr["model_test"][j], healthy,
+                   cfg.prbs_amplitude) for j in range(cfg.n_model_test)]
+    long_plan += [(f"shape:{j}", sr["band_shape"][j], healthy, 0.0) for j in range(cfg.n_shape)]
+    long_plan += [(f"test:{j}", sr["table4"][j], table4_faults(cfg.dt), 0.0)
                   for j in range(n_test)]
-    long_plan += [(f"ff:{j}", base + 200 + j, healthy, 0.0) for j in range(n_test)]
+    long_plan += [(f"ff:{j}", sr["fault_free"][j], healthy, 0.0) for j in range(n_test)]
     for i, (kind, f) in enumerate(UNSEEN.items()):
         mags = {n: (m * f if (f > 0 or n != "air_leak") else m)
                 for n, m in mj.PAPER_MAGNITUDES.items()}
         for j in range(cfg.unseen_seeds):
-            long_plan.append((f"unseen:{kind}:{j}", base + 300 + 10 * i + j,
+            long_plan.append((f"unseen:{kind}:{j}", sr["unseen"][10 * i + j],
                               table4_faults(cfg.dt, mags, onset_shift=UNSEEN_SHIFT), 0.0))
     for i, kind in enumerate(OUT_OF_RANGE):
         for j in range(cfg.out_of_range_seeds):
-            long_plan.append((f"oor:{kind}:{j}", base + 60_000 + 10 * i + j,
+            long_plan.append((f"oor:{kind}:{j}", sr["extra"][10 * i + j],
                               out_of_range_faults(kind, cfg.dt), 0.0))
     short_plan = []
-    for split, off in (("cls_train", 40_000), ("cls_val", 50_000)):
+    for split, role in (("cls_train", "classifier_training"),
+                        ("cls_val", "classifier_validation")):
         k = 0
         for j in range(cfg.classifier_no_fault_runs):
-            short_plan.append((f"{split}:no_fault:0:{j}", base + off + k, healthy, 0.0))
+            short_plan.append((f"{split}:no_fault:0:{j}", sr[role][k], healthy, 0.0))
             k += 1
         for n in mj.FAULT_NAMES:
             for f in (*TRAIN_FACTORS, 1.0):
                 if n == "air_leak" and f < 0:
                     continue
-                short_plan.append((f"{split}:{n}:{f}:0", base + off + k,
+                short_plan.append((f"{split}:{n}:{f}:0", sr[role][k],
                                    single_fault(n, cfg.classifier_onset, cfg.dt,
                                                 mj.PAPER_MAGNITUDES[n] * f), 0.0))
                 k += 1
     return long_plan, short_plan
 
 
-def calibration_plan(cfg: TrainConfig, base: int):
+def calibration_plan(cfg: TrainConfig, seed: int):
     """The fault-free runs of the band calibration and of its hold-out check."""
+    sr = seed_roles(seed)
     healthy = mj.no_faults()
-    return ([(f"cal:{i}", base + 10_000 + i, healthy, 0.0) for i in range(cfg.n_calibration)]
-            + [(f"hold:{i}", base + 20_000 + i, healthy, 0.0) for i in range(cfg.n_holdout)])
+    return ([(f"cal:{i}", sr["band_calibration"][i], healthy, 0.0)
+             for i in range(cfg.n_calibration)]
+            + [(f"hold:{i}", sr["holdout"][i], healthy, 0.0) for i in range(cfg.n_holdout)])
 
 
 def simulate_plan(params, controller, plan, n_samples: int, cfg: TrainConfig,

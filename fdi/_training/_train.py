@@ -15,6 +15,7 @@ import mvem_jax as mj
 from .._detection._detector import Detector, diagnose
 from .._detection._thresholds import Thresholds
 from .._scenarios import inputs_of
+from .._seeds import seed_roles
 from ._bands import fit_bands
 from ._classify import fit_classifiers, fit_rejection
 from ._config import TRAIN_STAGES, StageLog, TrainConfig
@@ -133,14 +134,16 @@ def train_detector(cfg: TrainConfig | None = None, seed: int = 0, *,
     Stages: the feed-forward table; the closed-loop data on the batched kernel (plus
     `n_test` Table 4 sequences, as many fault-free runs and the unseen-magnitude sequences,
     simulated in the same batch for the caller's evaluation); the independent model (chosen
-    on the validation seed, Table 5 on the test seed); the bands (shape from `n_shape`
+    on the validation seed, then Levenberg–Marquardt through the free run, Table 5 over
+    `n_model_test` test seeds); the bands (shape from `n_shape`
     fault-free runs, scale by the conformal bound on `n_calibration` others); the
     classifier (chosen on validation runs among the paper's fixed-magnitude one and the
     multi-magnitude ones).
 
     **Arguments:**
     - `cfg`: the `TrainConfig` (default: `TrainConfig()`).
-    - `seed`: a non-negative integer; every data role's seeds derive from it.
+    - `seed`: the base seed, an integer in [0, 2048); every data role's seeds are its
+      ranges of the seed registry (`fdi.seed_roles(seed)`).
     - `progress`: a `StageLog` to report the stages to (default: silent).
     - `n_test`: evaluation sequences to simulate beside the training data (>= 0).
 
@@ -153,7 +156,7 @@ def train_detector(cfg: TrainConfig | None = None, seed: int = 0, *,
         raise ValueError(f"n_test must be a non-negative integer, got {n_test!r}")
     st = progress or StageLog(TRAIN_STAGES, verbose=False)
     P = mj.EngineParams()
-    base = 1000 * int(seed)
+    sr = seed_roles(int(seed))
 
     st.start(TRAIN_STAGES[0])
     table = mj.calibrate_feedforward(P)
@@ -161,14 +164,14 @@ def train_detector(cfg: TrainConfig | None = None, seed: int = 0, *,
     st.done()
 
     st.start(TRAIN_STAGES[1])
-    long_plan, short_plan = scenario_plans(cfg, base, n_test)
+    long_plan, short_plan = scenario_plans(cfg, int(seed), n_test)
     trajs = simulate_plan(P, ctrl, long_plan, cfg.n_samples, cfg)
     # a classifier run may leave the engine's envelope (a tight loop that follows a badly
     # scaled AFR sensor runs the engine far lean): such runs are dropped from its data
     short = simulate_plan(P, ctrl, short_plan, cfg.short_samples, cfg,
                           tolerate=("cls_train:", "cls_val:"))
     dropped = tuple(short_plan[i][0] for i in np.flatnonzero(~np.asarray(short.ok)))
-    cal_plan = calibration_plan(cfg, base)
+    cal_plan = calibration_plan(cfg, int(seed))
     Uc, Yc_meas = _simulate_io(P, ctrl, cal_plan, cfg.calibration_samples, cfg)
     role = {p[0]: i for i, p in enumerate(long_plan)}
     srole = {p[0]: i for i, p in enumerate(short_plan)}
@@ -189,10 +192,12 @@ def train_detector(cfg: TrainConfig | None = None, seed: int = 0, *,
             f"+ {len(cal_plan)} x {cfg.calibration_samples} samples")
 
     st.start(TRAIN_STAGES[2])
-    model, model_info = fit_model(cfg, U, Y, Yc, role, base)
-    st.done(f"{model_info['spec']} x{model_info['width_scale']:g}: test-seed MAE " + ", ".join(
-        f"{k} {v:.4f}" if v is not None else f"{k} diverged"
-        for k, v in model_info["mae_scaled"].items()))
+    model, model_info = fit_model(cfg, U, Y, Yc, role, {p[0]: p[1] for p in long_plan},
+                                  jax.random.key(sr["keys"][0]))
+    st.done(f"{model_info['training']}, {model_info['spec']} x{model_info['width_scale']:g}: "
+            f"MAE over {cfg.n_model_test} test seeds " + ", ".join(
+                f"{k} {v:.4f}" if v is not None else f"{k} diverged"
+                for k, v in model_info["mae_scaled"].items()))
 
     st.start(TRAIN_STAGES[3])
     det0 = Detector(model, Thresholds.symmetric(jnp.ones(4)), None, cfg.filter_mu,
@@ -215,7 +220,7 @@ def train_detector(cfg: TrainConfig | None = None, seed: int = 0, *,
 
     st.start(TRAIN_STAGES[5])
     kept = {r: i for r, i in srole.items() if r not in dropped}
-    classifiers, comparison, chosen = fit_classifiers(cfg, kept, raw_s, slabels, base)
+    classifiers, comparison, chosen = fit_classifiers(cfg, kept, raw_s, slabels, sr["keys"][1])
     clf = classifiers[chosen]
     detector = Detector(model, thresholds, clf, cfg.filter_mu, cfg.isolation_threshold,
                         cfg.n_consecutive)

@@ -210,7 +210,7 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/robustness",
     table0 = mj.calibrate_feedforward(P0)
     ctrl = mj.Controller(table0, mj.controller_gains(controller, P0, table0))
     fns = _detectors(det, cfg)
-    root = jax.random.key(int(seed))
+    root = jax.random.key(fdi.seed_roles(seed, "robustness")["robustness"][0])
     k_fleet = jax.random.fold_in(root, _TAG_FLEET)
     n = cfg.n_engines
     steps = [("level", lv) for lv in DISPERSION_LEVELS] + [("mismatch", m) for m in MISMATCHES]
