@@ -320,7 +320,7 @@ def write_report(out: Path, cfg, m: dict, figs: dict) -> None:
       f"×{rls['width_scale']:g}), mean | RLS worst | ours, one-step (dependent) | "
       "ours, noisy test data |"
       + "".join(f" {k} |" for k in mm["variants"]) + " paper Table 5 |")
-    w("|---" * (7 + len(mm["variants"])) + "|")
+    w("|---" * (8 + len(mm["variants"])) + "|")
 
     def mf(v):
         return "diverged" if v is None else f"{v:.4f}"
