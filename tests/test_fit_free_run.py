@@ -1,8 +1,8 @@
 """Levenberg–Marquardt through the free run: its Jacobian against forward-mode autodiff and
 finite differences, its fit against scipy's least_squares, and the fit lowering the
-free-run loss of its RLS start on held-out data."""
+free-run loss of its RLS start on held-out data (the last two, and the metric case, in
+the slow set: each compiles the whole fit)."""
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -18,15 +18,17 @@ from fdi._models._rbf import with_metric
 ALL = ("weights", "bias", "linear", "widths", "centres")
 
 
-def _tiny(n=120, hidden=3, linear=True, seed=3):
+def _tiny(n=120, hidden=3, seed=3):
+    """A small model with random centres, per-unit widths, random weights and a zero linear
+    tail (no K-means compile), on the synthetic system's data."""
     u, y = dataset(n, seed)
-    m = fdi.fit_narx_rls(u, y, hidden, key=jax.random.key(0), mu=1.0, width_scale=3.0,
-                         n_init=1, linear=linear, p=1)
-    net = eqx.tree_at(lambda n: n.widths, m.net, jnp.full((hidden,), m.net.widths))
-    return u, y, eqx.tree_at(lambda x: x.net, m, net)
+    m = fdi.init_narx(u, y, hidden, key=jax.random.key(0), centres="random", p=1,
+                      shared_width=False, width_scale=3.0, weight_scale=0.3, linear=True)
+    return u, y, m
 
 
-@pytest.mark.parametrize(("metric", "horizon"), [(False, 7), (True, 1000)])
+@pytest.mark.parametrize(("metric", "horizon"),
+                         [(False, 7), pytest.param(True, 1000, marks=pytest.mark.slow)])
 def test_jacobian_matches_forward_mode_and_finite_differences(metric, horizon):
     u, y, m = _tiny()
     net = with_metric(m.net, "full") if metric else m.net
@@ -34,10 +36,10 @@ def test_jacobian_matches_forward_mode_and_finite_differences(metric, horizon):
     theta, unravel = ravel_pytree(F._groups(net, groups))
     data = F._prepare(m, u, y, "u/y")
     w = jnp.asarray([1.0, 2.0])
-    res = lambda t: F._residuals(t, unravel, net, m.spec, data, horizon, w)  # noqa: E731
-    r, jac = F._linearised(theta, unravel, net, m.spec, data, horizon, w)
+    res = jax.jit(lambda t: F._residuals(t, unravel, net, m.spec, data, horizon, w))
+    r, jac = jax.jit(lambda t: F._linearised(t, unravel, net, m.spec, data, horizon, w))(theta)
     np.testing.assert_allclose(r, res(theta), rtol=0, atol=1e-14)
-    ref = jax.jacfwd(res)(theta)
+    ref = jax.jit(jax.jacfwd(res))(theta)
     np.testing.assert_allclose(jac, ref, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(ref))))
     # central differences along random directions (independent of autodiff)
     rng = np.random.default_rng(0)
@@ -56,8 +58,9 @@ def test_charbonnier_residual_and_slope():
                                rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_fit_matches_scipy_least_squares_on_a_tiny_model():
-    # two units, output weights, bias and tail only: both solvers from the RLS start to
+    # two units, output weights, bias and tail only: both solvers from the same start to
     # convergence on the full free-run residuals
     u, y, m = _tiny(n=100, hidden=2)
     groups = ("weights", "bias", "linear")
@@ -73,7 +76,7 @@ def test_fit_matches_scipy_least_squares_on_a_tiny_model():
                                        xtol=1e-15, ftol=1e-15, gtol=1e-15)
     ours = ravel_pytree(F._groups(fitted.net, groups))[0]
     n_res = data.target.size
-    assert float(rec.loss[-1]) < float(jnp.mean(res(theta0) ** 2))  # below its RLS start
+    assert float(rec.loss[-1]) < 0.5 * float(jnp.mean(res(theta0) ** 2))  # below its start
     assert float(rec.loss[-1]) == pytest.approx(2 * ref.cost / n_res, rel=1e-8)
     np.testing.assert_allclose(ours, ref.x, rtol=1e-5, atol=1e-7)
 
