@@ -34,12 +34,6 @@ def test_every_shown_figure_is_recorded():
     assert set(RECORD["figures"]) == set(figures.FIGURES)
 
 
-# The shipped figures were made before the training defaults gained the 2070-sample band
-# calibration, the seed registry, the LM-trained model and the controller choice: they are
-# stale until `python -m experiments.figures --out docs` is run again. strict: once they
-# are regenerated this passes, and the marker must go.
-@pytest.mark.xfail(strict=True, reason="shipped figures predate the current training "
-                   "defaults; regenerate with python -m experiments.figures --out docs")
 @pytest.mark.parametrize("name", figures.FIGURES)
 def test_record_matches_the_file_and_the_current_defaults(name):
     rec = RECORD["figures"][name]
