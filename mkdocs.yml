@@ -58,6 +58,7 @@ nav:
       - Scoring rules: scoring.md
       - Architecture: architecture.md
       - Performance notes: performance.md
+      - Committed benchmark: bench/bench.md
       - API mvem_jax: api/mvem_jax.md
       - API fdi: api/fdi.md
 validation:

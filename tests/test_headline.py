@@ -53,11 +53,11 @@ def headline(tr, thresholds=None, classifier=None) -> dict:
     clf = det.classifier if classifier is None else classifier
     test = [tr.role[f"test:{j}"] for j in range(N_TEST)]
     ff = [tr.role[f"ff:{j}"] for j in range(N_TEST)]
-    hold = [tr.srole[f"hold:{i}"] for i in range(cfg.n_holdout)]
+    hold = [tr.cal_role[f"hold:{i}"] for i in range(cfg.n_holdout)]
     args = (th, clf, jnp.asarray(det.mu), jnp.asarray(det.isolation_threshold))
     a, d = (np.asarray(x) for x in _decide(jnp.asarray(tr.raw[test + ff]),
                                            jnp.asarray(tr.filtered[test + ff]), *args))
-    a_hold, _ = _decide(jnp.asarray(tr.raw_short[hold]), jnp.asarray(tr.filtered_short[hold]),
+    a_hold, _ = _decide(jnp.asarray(tr.raw_cal[hold]), jnp.asarray(tr.filtered_cal[hold]),
                         *args)
     seqs = [fdi.summarise_scenario(a[j], tr.labels[i], dt=cfg.dt, warmup=cfg.warmup,
                                    grace=cfg.grace, decision=d[j]) for j, i in enumerate(test)]
