@@ -62,6 +62,7 @@ from ._detection._conformal import BandCalibration as BandCalibration
 from ._detection._conformal import conformal_bands as conformal_bands
 from ._detection._conformal import min_calibration_runs as min_calibration_runs
 from ._detection._conformal import scale_thresholds as scale_thresholds
+from ._detection._conformal import widen_to_run_maxima as widen_to_run_maxima
 from ._detection._cusum import Cusum as Cusum
 from ._detection._cusum import cusum as cusum
 from ._detection._isolation import PAPER_ISOLATION_THRESHOLD as PAPER_ISOLATION_THRESHOLD

@@ -144,3 +144,43 @@ def test_per_run_takes_the_calibration_maximum():
                     for r in e])
     assert cal.scale == pytest.approx(score)
     assert not _alarms(e, cal.thresholds, 3)[:, 10:].any()
+
+
+def _held_max(e, lo, hi, n_consecutive, warmup):
+    """Independent reference: per channel, the largest value that stays above itself for
+    n_consecutive samples (a running minimum written as a loop), after the warm-up."""
+    c, h = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    s = np.abs(e - c) / h
+    best = -np.inf
+    for k in range(warmup + n_consecutive - 1, s.shape[0]):
+        if k - n_consecutive + 1 < 0:
+            continue
+        best = max(best, s[k - n_consecutive + 1:k + 1].min())
+    return best
+
+
+def test_widen_to_run_maxima_matches_a_loop_and_evens_out_the_channels():
+    rng = np.random.default_rng(5)
+    e = _runs(rng, 40)
+    e[:, :, 0] *= 6.0  # one heavy channel: with the base shape it sets the common scale
+    W, N = 10, 2
+    wide = fdi.widen_to_run_maxima(BASE, e, n_consecutive=N, warmup=W)
+    lo, hi = np.asarray(BASE.lower), np.asarray(BASE.upper)
+    for ch in range(2):
+        f = max(_held_max(r[:, ch], lo[ch], hi[ch], N, W) for r in e)
+        assert np.asarray(wide.upper - wide.lower)[ch] == pytest.approx(f * (hi - lo)[ch],
+                                                                         rel=1e-12)
+    np.testing.assert_allclose(np.asarray(wide.lower + wide.upper), lo + hi, rtol=1e-12)
+    # on fresh runs the common conformal scale is of order 1 on the widened shape, while on
+    # the base shape the heavy channel sets it: the light channel's band ends up far wider
+    cal = _runs(rng, 40)
+    cal[:, :, 0] *= 6.0
+    s_wide = fdi.conformal_bands(wide, cal, target=0.05, n_consecutive=N, warmup=W).scale
+    s_base = fdi.conformal_bands(BASE, cal, target=0.05, n_consecutive=N, warmup=W).scale
+    light_wide = s_wide * np.asarray(wide.upper - wide.lower)[1]
+    light_base = s_base * (hi - lo)[1]
+    assert 0.3 < s_wide < 2.0 and light_wide < 0.5 * light_base, (s_wide, s_base)
+    with pytest.raises(ValueError, match="filtered must have shape"):
+        fdi.widen_to_run_maxima(BASE, e[0], n_consecutive=N)
+    with pytest.raises(ValueError, match="warmup"):
+        fdi.widen_to_run_maxima(BASE, e, warmup=200)

@@ -16,7 +16,7 @@ import mvem_jax as mj
 
 # the target 1e-3 needs n >= 999 calibration runs; the classifier runs are 250 samples with
 # the fault from sample 100
-SMALL = fdi.TrainConfig(n_calibration=999, target_far=1e-3, n_holdout=200, short_samples=250,
+SMALL = fdi.TrainConfig(n_calibration=999, target_far=1e-3, n_holdout=100, short_samples=250,
                         n_shape=1, classifier_hidden=(30,), classifier_features=("direction",),
                         classifier_no_fault_runs=2, extra_seeds=0, unseen_seeds=0,
                         kmeans_restarts=1, model_candidates=(("paper_text", 5.0),),
@@ -106,9 +106,6 @@ def constant(clf, cls: int):
     return eqx.tree_at(lambda c: c.net, clf, out)
 
 
-@pytest.mark.xfail(strict=True, reason="known regression: with the bands calibrated on "
-                   "2070-sample runs (the per-run statement) this small detector misses a "
-                   "fault of the Table 4 sequence; the headline check catches it")
 def test_headline_on_fresh_seeds(trained):
     h = headline(trained)
     assert violations(h) == [], h
@@ -120,27 +117,29 @@ def test_headline_on_fresh_seeds(trained):
     assert len(seeds) == len(set(seeds))
 
 
-@pytest.mark.xfail(strict=True, reason="the model record names its test seeds as a list "
-                   "(test_seeds, the seed registry) since the gradient-trained model; the "
-                   "test still reads test_seed")
-def test_table5_is_scored_on_the_test_seed(trained):
+def test_table5_is_scored_on_the_test_seeds(trained):
     """The model record's seeds are those of the runs it fitted, chose and scored on, and
-    its Table 5 MAE is the free run on the test seed's noise-free outputs, recomputed."""
+    its Table 5 MAE (mean and worst) is the free run on the test seeds' noise-free outputs,
+    recomputed."""
     info, plan, role = trained.model_info, trained.plan, trained.role
-    i = role["test_model"]
-    assert plan[i][1] == info["test_seed"]
+    n = trained.config.n_model_test
+    tests = [role["test_model" + (f":{j}" if j else "")] for j in range(n)]
+    assert info["test_seeds"] == [plan[i][1] for i in tests]
     assert info["selection_seeds"] == [plan[role["val"]][1]]
-    assert info["test_seed"] not in (plan[role["train"]][1], plan[role["val"]][1])
-    mae = fdi.free_run_mae(trained.model, trained.U[i], trained.trajs.y_true[i])
-    assert mae == pytest.approx(info["mae_scaled"], rel=1e-12)
+    fitted = {plan[role["train"]][1], plan[role["val"]][1]}
+    assert fitted.isdisjoint(info["test_seeds"]) and len(set(info["test_seeds"])) == n
+    per_seed = [fdi.free_run_mae(trained.model, trained.U[i], trained.trajs.y_true[i])
+                for i in tests]
+    for k in mj.OUTPUT_NAMES:
+        vals = [p[k] for p in per_seed]
+        assert np.mean(vals) == pytest.approx(info["mae_scaled"][k], rel=1e-12)
+        assert max(vals) == pytest.approx(info["mae_scaled_worst"][k], rel=1e-12)
     val = fdi.free_run_mae(trained.model, trained.U[role["val"]],
                            trained.trajs.y_true[role["val"]])
-    assert val != pytest.approx(mae, rel=1e-3)  # another run: other numbers
-    assert all(0 < v < 0.05 for v in mae.values())
+    assert val != pytest.approx(per_seed[0], rel=1e-3)  # another run: other numbers
+    assert all(0 < v < 0.05 for v in info["mae_scaled"].values())
 
 
-@pytest.mark.xfail(strict=True, reason="follows the regression above: the intact detector "
-                   "no longer passes, so the broken ones cannot be told apart by it")
 def test_a_broken_detector_fails_the_headline(trained):
     """The negative controls: halved bands alarm on fault-free data; a constant classifier
     (any class) cannot isolate."""

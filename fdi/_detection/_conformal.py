@@ -225,3 +225,57 @@ def conformal_bands(
                            target=target, design_count=c_max, design_far=p_hat, bound=bound,
                            run_bound=run_bound, n_runs=n, n_scored=m, warmup=int(warmup),
                            n_consecutive=int(n_consecutive))
+
+
+def widen_to_run_maxima(base: Thresholds, filtered: ArrayLike, *, n_consecutive: int = 1,
+                        warmup: int = 0) -> Thresholds:
+    """A band shape for the per-run statement: each channel's band of `base` scaled about
+    its centre by that channel's largest held exceedance over fault-free runs.
+
+    The conformal scale (`conformal_bands` with `per_run=True`) multiplies every band by one
+    factor, the largest run maximum of the worst channel. When one channel's fault-free
+    residual has heavier tails than the others (a model error that spikes on some
+    transients), a quantile shape lets that channel set the factor for all of them, and the
+    others lose sensitivity. Scaling each channel to its own run maxima first makes the
+    channels comparable at the run level, so the common factor is near 1 on every channel.
+    The runs must be other fault-free runs than the calibration runs (the statement needs
+    the shape chosen without them), of the same length and start.
+
+    **Arguments:**
+
+    - `base`: the band shape to widen (e.g. `thresholds_from_fault_free`).
+    - `filtered`: fault-free filtered residuals, `(n_runs, N, n_out)`.
+    - `n_consecutive`: the detector's N (>= 1); the exceedance is held over N samples.
+    - `warmup`: samples at the start of each run that are not used (0 <= W < N).
+
+    **Returns:** a `Thresholds` with `base`'s centres; channel c's half-width is base's times
+    max over runs and samples k >= W of channel c's held exceedance (`consecutive_score` of
+    that channel alone).
+
+    **Raises:** `ValueError` for a bad shape, `n_consecutive` or `warmup`, non-finite
+    residuals, or a channel whose run maxima are not positive.
+    """
+    r = np.asarray(filtered, dtype=float)
+    if r.ndim != 3 or r.shape[-1] != base.n_out:
+        raise ValueError(f"filtered must have shape (n_runs, N, {base.n_out}), got {r.shape}")
+    if not isinstance(n_consecutive, int | np.integer) or n_consecutive < 1:
+        raise ValueError(f"n_consecutive must be an integer >= 1, got {n_consecutive!r}")
+    if not isinstance(warmup, int | np.integer) or not 0 <= warmup < r.shape[1] - n_consecutive:
+        raise ValueError(f"warmup must be an integer in [0, {r.shape[1] - n_consecutive}), "
+                         f"got {warmup!r}")
+    if not np.all(np.isfinite(r)):
+        raise ValueError("filtered residuals must be finite")
+    lo, hi = jnp.asarray(base.lower), jnp.asarray(base.upper)
+
+    def channel_max(c):
+        per_run = jax.vmap(lambda e: consecutive_score(e[:, c:c + 1], lo[c:c + 1],
+                                                       hi[c:c + 1], int(n_consecutive)))
+        return float(jnp.max(per_run(jnp.asarray(r))[:, int(warmup):]))
+
+    factors = np.array([channel_max(c) for c in range(base.n_out)])
+    if not np.all(factors > 0):
+        raise ValueError(f"the run maxima of channels {np.flatnonzero(~(factors > 0)).tolist()} "
+                         "are not positive; the base bands do not fit these residuals")
+    centre = 0.5 * (base.lower + base.upper)
+    half = 0.5 * (base.upper - base.lower) * jnp.asarray(factors, dtype=base.lower.dtype)
+    return Thresholds(lower=centre - half, upper=centre + half)

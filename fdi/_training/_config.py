@@ -58,6 +58,10 @@ class TrainConfig:
     quantile: float = 0.999  # band shape: quantile of fault-free filtered residuals...
     margin: float = 0.1  # ...plus this relative margin
     n_shape: int = 3  # fault-free long runs that set the band shape
+    # fault-free runs of the calibration length whose per-channel run maxima widen each
+    # channel's band before the common conformal scale (fdi.widen_to_run_maxima; 0: the
+    # quantile shape alone, so the heaviest-tailed channel sets every channel's scale)
+    n_width_runs: int = 100
     classifier_hidden: tuple[int, ...] = (50, 150, 250)  # candidates (the paper's; it chose 250)
     classifier_features: tuple[str, ...] = ("raw", "direction")  # multi-magnitude variants
     classifier_onset: int = 100  # sample at which each classifier run's fault starts
@@ -85,6 +89,10 @@ class TrainConfig:
                              f"{self.out_of_range_seeds!r}")
         if not 0.0 < self.unknown_share < 0.5:
             raise ValueError(f"unknown_share must be in (0, 0.5), got {self.unknown_share!r}")
+        if isinstance(self.n_width_runs, bool) or not isinstance(self.n_width_runs, int) \
+                or not 0 <= self.n_width_runs <= 4096:
+            raise ValueError(f"n_width_runs must be an integer in [0, 4096], got "
+                             f"{self.n_width_runs!r}")
         if self.model_training not in ("gradient_free_run", "rls"):
             raise ValueError(f"model_training must be 'gradient_free_run' or 'rls', got "
                              f"{self.model_training!r}")
@@ -162,6 +170,10 @@ def data_roles(cfg: TrainConfig, seed: int, n_test: int) -> dict:
         "model selection (lags, width factor, LM stopping point)": seeds("model_selection", 1),
         "Table 5 MAE (test)": seeds("model_test", cfg.n_model_test),
         "band shape (quantile rule)": seeds("band_shape", cfg.n_shape),
+        "band widths (per-channel run maxima)": (
+            f"seeds {sr['band_shape'][cfg.n_shape]}.."
+            f"{sr['band_shape'][cfg.n_shape + cfg.n_width_runs - 1]}"
+            if cfg.n_width_runs else "none (quantile shape alone)"),
         "band scale (conformal calibration)": seeds("band_calibration", cfg.n_calibration),
         "bound check (hold-out)": seeds("holdout", cfg.n_holdout),
         "calibration and hold-out run length": f"{cfg.calibration_samples} samples",

@@ -141,11 +141,14 @@ def scenario_plans(cfg: TrainConfig, seed: int, n_test: int):
 
 
 def calibration_plan(cfg: TrainConfig, seed: int):
-    """The fault-free runs of the band calibration and of its hold-out check."""
+    """The fault-free runs of the band widths, the band calibration and its hold-out
+    check (the widths' seeds follow the long shape runs' in the band-shape range)."""
     sr = seed_roles(seed)
     healthy = mj.no_faults()
-    return ([(f"cal:{i}", sr["band_calibration"][i], healthy, 0.0)
-             for i in range(cfg.n_calibration)]
+    return ([(f"width:{i}", sr["band_shape"][cfg.n_shape + i], healthy, 0.0)
+             for i in range(cfg.n_width_runs)]
+            + [(f"cal:{i}", sr["band_calibration"][i], healthy, 0.0)
+               for i in range(cfg.n_calibration)]
             + [(f"hold:{i}", sr["holdout"][i], healthy, 0.0) for i in range(cfg.n_holdout)])
 
 
