@@ -150,6 +150,22 @@ def scale_thresholds(base: Thresholds, scale: float) -> Thresholds:
     return Thresholds(lower=centre - scale * half, upper=centre + scale * half)
 
 
+def _checked_runs(base: Thresholds, filtered, n_consecutive, warmup) -> np.ndarray:
+    """`filtered` as a float array `(n_runs, N, n_out)`, after checking it, the detector's
+    N and the warm-up against it."""
+    r = np.asarray(filtered, dtype=float)
+    if r.ndim != 3 or r.shape[-1] != base.n_out:
+        raise ValueError(f"filtered must have shape (n_runs, N, {base.n_out}), got {r.shape}")
+    if not isinstance(n_consecutive, int | np.integer) or n_consecutive < 1:
+        raise ValueError(f"n_consecutive must be an integer >= 1, got {n_consecutive!r}")
+    if not isinstance(warmup, int | np.integer) or not 0 <= warmup < r.shape[1] - n_consecutive:
+        raise ValueError(f"warmup must be an integer in [0, {r.shape[1] - n_consecutive}), "
+                         f"got {warmup!r}")
+    if not np.all(np.isfinite(r)):
+        raise ValueError("filtered residuals must be finite")
+    return r
+
+
 def min_calibration_runs(target: float) -> int:
     """The fewest calibration runs for which `target` can be certified: n >= (1 - t)/t."""
     _check_range("target", target, 0.0, 1.0, low_closed=False, high_closed=False)
@@ -192,16 +208,7 @@ def conformal_bands(
     """
     target = float(_check_range("target", target, 0.0, 1.0, low_closed=False,
                                 high_closed=False))
-    r = np.asarray(filtered, dtype=float)
-    if r.ndim != 3 or r.shape[-1] != base.n_out:
-        raise ValueError(f"filtered must have shape (n_runs, N, {base.n_out}), got {r.shape}")
-    if not isinstance(n_consecutive, int | np.integer) or n_consecutive < 1:
-        raise ValueError(f"n_consecutive must be an integer >= 1, got {n_consecutive!r}")
-    if not isinstance(warmup, int | np.integer) or not 0 <= warmup < r.shape[1] - n_consecutive:
-        raise ValueError(f"warmup must be an integer in [0, {r.shape[1] - n_consecutive}), "
-                         f"got {warmup!r}")
-    if not np.all(np.isfinite(r)):
-        raise ValueError("filtered residuals must be finite")
+    r = _checked_runs(base, filtered, n_consecutive, warmup)
     n, m = r.shape[0], r.shape[1] - int(warmup)
     need = min_calibration_runs(target)
     if n < need:
@@ -255,16 +262,7 @@ def widen_to_run_maxima(base: Thresholds, filtered: ArrayLike, *, n_consecutive:
     **Raises:** `ValueError` for a bad shape, `n_consecutive` or `warmup`, non-finite
     residuals, or a channel whose run maxima are not positive.
     """
-    r = np.asarray(filtered, dtype=float)
-    if r.ndim != 3 or r.shape[-1] != base.n_out:
-        raise ValueError(f"filtered must have shape (n_runs, N, {base.n_out}), got {r.shape}")
-    if not isinstance(n_consecutive, int | np.integer) or n_consecutive < 1:
-        raise ValueError(f"n_consecutive must be an integer >= 1, got {n_consecutive!r}")
-    if not isinstance(warmup, int | np.integer) or not 0 <= warmup < r.shape[1] - n_consecutive:
-        raise ValueError(f"warmup must be an integer in [0, {r.shape[1] - n_consecutive}), "
-                         f"got {warmup!r}")
-    if not np.all(np.isfinite(r)):
-        raise ValueError("filtered residuals must be finite")
+    r = _checked_runs(base, filtered, n_consecutive, warmup)
     lo, hi = jnp.asarray(base.lower), jnp.asarray(base.upper)
 
     def channel_max(c):

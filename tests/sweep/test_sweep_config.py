@@ -29,6 +29,8 @@ from fdi.commands import sweep
     (("noise = \"default\"", "noise = \"loud\""), sweep.SweepConfigError, "noise"),
     (("kind = \"prbs\"", "kind = \"stair\""), sweep.SweepConfigError, "staircase"),
     (("chunk = 4", "chunk = 4\ndtype = \"float16\""), sweep.SweepConfigError, "dtype"),
+    (("chunk = 4", "chunk = 4\ncontroller = \"tunned\""), sweep.SweepConfigError,
+     "did you mean 'tuned'"),
 ])
 def test_bad_config_named_errors(tiny, tmp_path, edit, error, match):
     """Each mistake raises its error from reading the config or, for what depends on the

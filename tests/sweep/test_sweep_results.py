@@ -13,6 +13,7 @@ from _harness import CONFIG, DT, GRACE, N_SCENARIOS, WARMUP, N, num, rows, write
 import fdi
 import mvem_jax as mj
 from fdi import sweep as fsweep
+from fdi._scenarios import run_scenario
 from fdi.commands import sweep
 from fdi.commands.sweep import _run
 
@@ -194,3 +195,39 @@ def test_float32_sweep_agrees_with_float64(tiny, single_run, tmp_path):
 
 def rows_(out):
     return rows(out / "scenarios.csv")
+
+
+@pytest.mark.slow  # a second compile of the sweep kernel, and single runs under the tuned loop
+def test_tuned_controller_sweep_matches_single_runs_under_it(tiny, single_run, tmp_path):
+    """`controller = "tuned"`: every scenario runs under the SIMC lambda loop, as a single
+    run with `mj.controller_gains("tuned")` does (peak score and FAR of each row), and the
+    rows differ from the paper-loop sweep's."""
+    text = tiny["config"].read_text().replace("chunk = 4", "chunk = 4\ncontroller = \"tuned\"")
+    summary = sweep.main(write(tmp_path, text), tmp_path / "tuned", verbose=False)
+    assert summary["config"]["controller"] == "tuned"
+    params = tiny["params"]
+    table = mj.calibrate_feedforward(params)
+    ctrl = mj.Controller(table, mj.controller_gains("tuned", params, table))
+    sim = jax.jit(lambda key, faults: run_scenario(
+        params, ctrl, key, faults, 5e-5, 0.002, n_samples=N, dt=DT,
+        schedule=dict(low_deg=20.0, high_deg=60.0, hold_min_samples=10,
+                      hold_max_samples=40)))
+    det = tiny["det"]
+    tuned, paper = rows_(tmp_path / "tuned"), rows_(single_run[0])
+    n_checked = 0
+    for row in tuned:
+        if row["status"] != "ok" or row["fault"] == "injector":
+            continue
+        mag, onset = float(row["magnitude"]), float(row["onset_s"])
+        k_on = round(onset / DT)
+        k_off = k_on + round(float(row["duration_s"]) / DT)
+        faults = mj.make_faults({row["fault"]: (mag, (k_on - 0.5) * DT, (k_off - 0.5) * DT)})
+        traj = sim(jax.random.fold_in(jax.random.key(7), int(row["seed"])), faults)
+        d = fdi.diagnose(det, fdi.inputs_of(traj), traj.y_meas)
+        s = fdi.summarise_scenario(np.asarray(d.alarm), np.asarray(traj.label), dt=DT,
+                                   warmup=WARMUP, grace=GRACE, decision=np.asarray(d.decision))
+        np.testing.assert_allclose(num(row["far"]), s["detection"]["false_alarm_rate"],
+                                   rtol=1e-12)
+        n_checked += 1
+    assert n_checked >= 4
+    assert any(a["peak_score"] != b["peak_score"] for a, b in zip(tuned, paper, strict=True))

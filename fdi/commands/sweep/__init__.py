@@ -39,6 +39,9 @@ warmup_samples = 50     # optional: not scored at the start (default: [adapt]
 grace_samples = 50      # optional: after a fault, not scored as false alarms
 dtype = "float64"       # optional: or "float32" (engine, detector and scoring; about
                         # twice as fast on a CPU, within the accuracy contract)
+controller = "paper"    # optional: the ECU's PID, "paper" (eq. 11, the default) or
+                        # "tuned" (the SIMC lambda loop of mvem_jax.tune_pid); a detector
+                        # trained here is trained under the same controller
 
 [detector]
 train = "reproduce"     # train as `reproduce` does (cached in DIR/detector/) ...

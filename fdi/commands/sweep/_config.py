@@ -11,6 +11,7 @@ import tomllib
 from pathlib import Path
 
 import fdi
+import mvem_jax as mj
 from fdi.sweep import EngineSpec, FaultAxis, ScheduleAxis, SweepSpec
 
 from ._schema import (
@@ -24,6 +25,7 @@ from ._schema import (
     detector_table,
     engine_table,
     fault_tables,
+    hint,
     number,
     schedule_tables,
 )
@@ -54,6 +56,7 @@ class SweepConfig:
     dtype: str = "float64"  # of the engine, the detector and the scoring
     engine: EngineSpec | None = None  # None: no [engine] table
     adapt: fdi.Adaptation | None = None  # None: no [adapt] table
+    controller: str = "paper"  # the ECU's PID (mvem_jax.controller_gains): "paper" | "tuned"
 
     def as_dict(self) -> dict:
         """The normalised config (defaults filled in) as written into summary.json; an
@@ -74,7 +77,8 @@ class SweepConfig:
         return {
             "samples": self.samples, "dt": self.dt, "seeds": self.seeds, "noise": self.noise,
             "chunk": self.chunk, "seed": self.seed, "warmup_samples": self.warmup,
-            "grace_samples": self.grace, "dtype": self.dtype, "detector": det,
+            "grace_samples": self.grace, "dtype": self.dtype,
+            "controller": self.controller, "detector": det,
             "schedule": [dataclasses.asdict(s) for s in self.schedules],
             "fault": [{"name": f.name, "magnitudes": list(f.magnitudes),
                        "onsets_s": list(f.onsets_s),
@@ -116,6 +120,10 @@ def parse_config(raw: dict, path: Path | None = None, *, check_model: bool = Tru
     if dtype not in DTYPES:
         raise SweepConfigError(f"dtype must be one of {DTYPES}, got {dtype!r}")
 
+    controller = raw.get("controller", "paper")
+    if controller not in mj.CONTROLLERS:
+        raise SweepConfigError(f"controller must be one of {mj.CONTROLLERS}, got "
+                               f"{controller!r}{hint(controller, mj.CONTROLLERS)}")
     detector = detector_table(raw.get("detector"), where, path, check_model)
 
     schedules = schedule_tables(raw.get("schedule", {}))
@@ -125,7 +133,7 @@ def parse_config(raw: dict, path: Path | None = None, *, check_model: bool = Tru
         raise EmptyGridError("seeds = 0: the grid is empty")
     engine = engine_table(raw["engine"]) if "engine" in raw else None
     return SweepConfig(samples, dt, seeds, noise, chunk, seed, warmup, grace, detector,
-                       schedules, faults, path, dtype, engine, adapt)
+                       schedules, faults, path, dtype, engine, adapt, controller)
 
 
 def load_config(path, *, check_model: bool = True) -> SweepConfig:

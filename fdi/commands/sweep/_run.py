@@ -28,7 +28,7 @@ from ._schema import EngineConfigError, SweepConfigError
 
 def _train_config(cfg: SweepConfig) -> fdi.TrainConfig:
     base = fdi.TrainConfig.quick() if cfg.detector["quick"] else fdi.TrainConfig()
-    return dataclasses.replace(base, dt=cfg.dt)
+    return dataclasses.replace(base, dt=cfg.dt, controller=cfg.controller)
 
 
 def train_detector(cfg: SweepConfig) -> fdi.Detector:
@@ -136,7 +136,8 @@ def run(config_path, out_dir, *, num_processes: int = 1, process_id: int = 0,
     if multi:
         det, det_info = dist.share_detector(det, det_info, process_id)
     params = mj.EngineParams()
-    controller = mj.default_controller(params)
+    table = mj.calibrate_feedforward(params)
+    controller = mj.Controller(table, mj.controller_gains(cfg.controller, params, table))
     adapt = cfg.adapt
     if cfg.dtype != "float64":  # calibrated and trained in float64, then cast
         det, adapt, params, controller = cast_floats((det, adapt, params, controller),

@@ -52,7 +52,8 @@ class EngineConfigError(SweepConfigError):
 # ------------------------------------------------------------------------------ the keys
 
 TOP_KEYS = ("samples", "dt", "seeds", "noise", "chunk", "seed", "warmup_samples",
-            "grace_samples", "dtype", "detector", "schedule", "fault", "engine", "adapt")
+            "grace_samples", "dtype", "controller", "detector", "schedule", "fault", "engine",
+            "adapt")
 ADAPT_KEYS = ("forgetting", "hold_off_samples", "learn_samples", "p0", "features")
 ENGINE_KEYS = ("dispersion", "distribution", "pressure_form", "delay_mode", "sensor_lag_s",
                "sensor_resolution")
@@ -65,7 +66,7 @@ FAULT_KEYS = ("name", "magnitudes", "onsets_s", "duration_s")
 RANGE_KEYS = ("start", "stop", "num")
 
 
-def _hint(value, allowed, fold_case: bool = False) -> str:
+def hint(value, allowed, fold_case: bool = False) -> str:
     """"; did you mean 'x'?" for the allowed value nearest `value`, or ""."""
     names = {(a.lower() if fold_case else a): a for a in allowed}
     key = str(value).lower() if fold_case else str(value)
@@ -76,7 +77,7 @@ def _hint(value, allowed, fold_case: bool = False) -> str:
 def check_keys(table: dict, allowed, where: str) -> None:
     for k in table:
         if k not in allowed:
-            raise UnknownKeyError(f"{where}: unknown key {k!r}{_hint(k, allowed)} (allowed: "
+            raise UnknownKeyError(f"{where}: unknown key {k!r}{hint(k, allowed)} (allowed: "
                                   f"{', '.join(allowed)})")
 
 
@@ -136,7 +137,7 @@ def _sensor_table(t: dict, key: str, where: str) -> tuple[float, ...]:
     for name in v:
         if name not in mj.OUTPUT_NAMES:
             raise EngineConfigError(f"{where}.{key}: unknown sensor {name!r}"
-                                    f"{_hint(name, mj.OUTPUT_NAMES)} (allowed: "
+                                    f"{hint(name, mj.OUTPUT_NAMES)} (allowed: "
                                     f"{', '.join(mj.OUTPUT_NAMES)})")
     out = []
     for name in mj.OUTPUT_NAMES:
@@ -156,7 +157,7 @@ def _choice(t: dict, key: str, allowed, default, where: str, error=EngineConfigE
     v = t.get(key, default)
     if v not in allowed:
         raise error(f"{where}.{key} must be one of {tuple(allowed)}, got {v!r}"
-                    f"{_hint(v, allowed)}")
+                    f"{hint(v, allowed)}")
     return v
 
 
@@ -197,7 +198,7 @@ def engine_table(t, where: str = "[engine]"):
     for name, rel in disp.items():
         if name not in mj.PARAM_NAMES:
             raise EngineConfigError(f"{where}.dispersion: unknown parameter {name!r}"
-                                    f"{_hint(name, mj.PARAM_NAMES, fold_case=True)} "
+                                    f"{hint(name, mj.PARAM_NAMES, fold_case=True)} "
                                     f"(allowed: {', '.join(mj.PARAM_NAMES)})")
         key = f"{where}.dispersion.{name}"
         if isinstance(rel, bool) or not isinstance(rel, int | float):
@@ -308,7 +309,7 @@ def fault_tables(faults_raw, where: str, dt: float) -> tuple[FaultAxis, ...]:
         name = f["name"]
         if name not in mj.FAULT_NAMES:
             raise SweepConfigError(f"{fw}.name: unknown fault {name!r}"
-                                   f"{_hint(name, mj.FAULT_NAMES)} (allowed: "
+                                   f"{hint(name, mj.FAULT_NAMES)} (allowed: "
                                    f"{', '.join(mj.FAULT_NAMES)})")
         mags = _magnitudes(f["magnitudes"], fw, name)
         on = f["onsets_s"] if isinstance(f["onsets_s"], list) else [f["onsets_s"]]
