@@ -180,7 +180,12 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results",
                        "rule": cfg.band_rule,
                        "shape": f"quantile {cfg.quantile} of the pooled filtered residuals of "
                                 f"{cfg.n_shape} fault-free runs plus {cfg.margin:.0%} margin, "
-                                "per side",
+                                "per side" + (
+                                    f"; each channel then widened to its largest held "
+                                    f"exceedance over {cfg.n_width_runs} other fault-free "
+                                    f"runs of {cfg.calibration_samples} samples "
+                                    "(fdi.widen_to_run_maxima), so that no channel's tails "
+                                    "set the others' scale" if cfg.n_width_runs else ""),
                        "calibration": dict(tr.calibration.summary(),
                                            far_holdout=hold["far"],
                                            n_holdout_runs=hold["n_runs"],

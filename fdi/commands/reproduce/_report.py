@@ -309,7 +309,7 @@ def write_report(out: Path, cfg, m: dict, figs: dict) -> None:
       f"{cfg.calibration_samples} samples for a per-sample FAR target of "
       f"{cal['target_far']:g} "
       "with the N-consecutive rule inside the score (run-level split conformal; "
-      "`fdi._detection._conformal`).")
+      "`fdi.conformal_bands`).")
     w(f"- Scoring (docs/scoring.md): per-sample rates, warm-up {p['warmup_samples']} samples, "
       "grace "
       f"{p['grace_samples']} samples after each fault window; detection window = fault window "
