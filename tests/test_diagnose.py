@@ -2,7 +2,7 @@
 column or row and leave nothing behind; the command's per-sample output is the library's
 `fdi.diagnose` / `fdi.diagnose_adaptive` on the same log; events and the false-alarm
 coverage by hand. The default tests use a small saved detector and log (tests/data); the
-scenario on engines that are not the model is in the slow set."""
+logs of engines that are not the model are in tests/test_diagnose_mismatch.py."""
 
 from __future__ import annotations
 
@@ -209,38 +209,3 @@ def test_train_then_diagnose_a_simulate_log_with_estimate(tmp_path, capsys):
     assert 100.0 <= ev[0]["start_s"] <= 102.0
     lo, hi = ev[0]["estimate"]["ci95"]
     assert lo - 0.01 <= 0.1 <= hi + 0.01
-
-
-@pytest.fixture(scope="module")
-def mismatch_rows():
-    """`experiments/diagnose_logs.py` on four engines (fleet dispersion, the adiabatic
-    manifold on two, slower EGO sensor, AR(1) noise), each log begun by 60 s of
-    fault-free commissioning; the saved quick detector."""
-    from experiments import diagnose_logs as dl
-
-    d, _ = fdi.load_detector(DETECTOR)
-    rows = []
-    for eng, f, k, o, cols in dl.make_logs(4):
-        res = fdi.diagnose_log(d, cols, dt=0.1, commission_s=60.0)
-        rows.append(dict(dl.score(res, f, o), fault=f, factor=k))
-    return rows
-
-
-@pytest.mark.slow
-def test_engines_that_are_not_the_model_paper_magnitude(mismatch_rows):
-    assert not any(r["false_alarm"] for r in mismatch_rows)
-    paper = [r for r in mismatch_rows if r["factor"] == 1.0]
-    assert all(r["delay_s"] is not None and r["delay_s"] <= 2.0 for r in paper)
-    assert {r["fault"] for r in paper if r["named"]} == set(mj.FAULT_NAMES)
-    assert all(r["named"] for r in paper)
-
-
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="at half the paper's magnitudes the AFR-sensor fault "
-                   "goes undetected on 3 of 4 engines and the injector takes up to 7.6 s "
-                   "with bands at the calibration maximum of 2070-sample runs "
-                   "(docs/howto/diagnose.md)")
-def test_engines_that_are_not_the_model_half_magnitude(mismatch_rows):
-    half = [r for r in mismatch_rows if r["factor"] == 0.5]
-    assert all(r["delay_s"] is not None and r["delay_s"] <= 5.0 for r in half)
-    assert len({r["fault"] for r in half if r["named"]}) >= 5

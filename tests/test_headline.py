@@ -5,14 +5,18 @@ against bounds that a broken detector misses. The same scoring of two broken det
 (the bands halved, the classifier replaced by a constant) must fail those bounds, so the
 check can fail."""
 
+import json
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_train_command import _check_record
 
 import fdi
 import mvem_jax as mj
+from fdi.commands.train import train_record
 
 # the target 1e-3 needs n >= 999 calibration runs; the classifier runs are 250 samples with
 # the fault from sample 100
@@ -149,3 +153,13 @@ def test_a_broken_detector_fails_the_headline(trained):
         h = headline(trained, classifier=constant(trained.detector.classifier, cls))
         v = violations(h)
         assert any(x.startswith(("fia", f"{h['isolated']} of 6")) for x in v), (cls, h)
+
+
+def test_train_record_of_the_trained_detector(trained):
+    """`mvem-fdi train`'s record of this detector: the keys it promises, the statement's
+    run length, and the model's test seeds (the same record the command writes)."""
+    rec = train_record(trained, quick=True)
+    _check_record(rec)
+    assert rec["model_selection"]["test_seeds"] == trained.model_info["test_seeds"]
+    assert rec["band_calibration"]["run_length_samples"] == SMALL.calibration_samples
+    json.dumps(rec)  # JSON-ready
