@@ -1,4 +1,4 @@
-"""Fault-size estimation (issue 7): a planted magnitude is recovered from a short closed-loop
+"""Fault-size estimation: a planted magnitude is recovered from a short closed-loop
 record (noise-free: to solver precision; with sensor noise: within a few standard errors,
 which match the scatter), from a replayed and from a measured start, the onset too; and
 each bad input raises its named error.

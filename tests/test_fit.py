@@ -1,4 +1,4 @@
-"""Parameter fitting (issue 7): recovery of planted parameters, the Jacobian against
+"""Parameter fitting: recovery of planted parameters, the Jacobian against
 finite differences, named errors, and the `mvem-fdi fit` command.
 
 Compile time dominates: every test below shares one 120-sample record and one model

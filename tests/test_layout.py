@@ -141,7 +141,8 @@ _HISTORY = re.compile(r"(?<!Diffrax )(?<!Equinox )\b(issue|Issue) ?#?\d+|\(issue
 
 
 def test_no_issue_numbers_or_process_history_in_shipped_text():
-    files = [p for _, p, _ in _modules()] + sorted((ROOT / "experiments").rglob("*.toml"))
+    files = ([p for _, p, _ in _modules()] + sorted((ROOT / "experiments").rglob("*.toml"))
+             + sorted((ROOT / "tests").rglob("*.py")))
     hits = [f"{p.relative_to(ROOT)}:{i}: {line.strip()}" for p in files
             for i, line in enumerate(p.read_text().splitlines(), 1) if _HISTORY.search(line)]
     assert hits == []

@@ -53,7 +53,7 @@ def test_table5_rows_and_both_lag_readings(run):
 
 
 def test_gradient_training_improves_on_rls(run):
-    """Issue 4: gradient training through the free run beats its RLS start on the held-out
+    """Gradient training through the free run beats its RLS start on the held-out
     seed (mean scaled MAE over the four outputs, and speed and AFR each)."""
     _, s = run
     for grad, rls in (("paper_text/grad", "paper_text/rls_tuned"),

@@ -1,4 +1,4 @@
-"""Fault-signature matrices (issue 7): the forward-mode closed loop against the library's,
+"""Fault-signature matrices: the forward-mode closed loop against the library's,
 the steady and trajectory Jacobians against central finite differences, the physics of
 the steady signatures (mvem.md section 8), and the named errors.
 
