@@ -87,8 +87,11 @@ def test_bad_log_one_line_error_and_nothing_written(case, log, tmp_path, capsys)
     rc, stdout, err = _run(["diagnose", "--data", str(path), "--detector", str(DETECTOR),
                             "--out", str(out), "--commission-s", str(comm)], capsys)
     assert rc == 2
-    line = err.strip()
-    assert "\n" not in line and line.startswith("mvem-fdi diagnose: error:")
+    # the first command of a process also says once which JAX devices it runs on
+    lines = [x for x in err.strip().splitlines() if "host (CPU) device" not in x]
+    assert len(lines) == 1, err
+    line = lines[0]
+    assert line.startswith("mvem-fdi diagnose: error:")
     for w in words:
         assert w in line, (w, line)
     assert not out.exists() or not any(out.iterdir())
