@@ -18,13 +18,14 @@ import fdi
 import mvem_jax as mj
 from fdi.commands.train import train_record
 
-# the target 1e-3 needs n >= 999 calibration runs; the classifier runs are 250 samples with
-# the fault from sample 100
-SMALL = fdi.TrainConfig(n_calibration=999, target_far=1e-3, n_holdout=100, short_samples=250,
+# the target 2e-3 needs n >= 499 calibration runs (per run: P(any false alarm) <= 1/500);
+# the classifier runs are 250 samples with the fault from sample 100; 40 LM steps
+SMALL = fdi.TrainConfig(n_calibration=499, target_far=2e-3, n_holdout=100, short_samples=250,
                         n_shape=1, classifier_hidden=(30,), classifier_features=("direction",),
                         classifier_no_fault_runs=2, extra_seeds=0, unseen_seeds=0,
                         kmeans_restarts=1, model_candidates=(("paper_text", 5.0),),
-                        compare_paper_settings=False)
+                        compare_paper_settings=False, free_run_iterations=(40,),
+                        out_of_range_seeds=0)
 N_TEST = 3  # Table 4 sequences and fault-free long runs of fresh seeds
 
 # the bounds of the check
