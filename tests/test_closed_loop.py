@@ -146,6 +146,7 @@ def test_multiple_faults_at_once():
     assert np.all(np.asarray(tr.label[25:30]) == 1)  # the first active fault names the label
 
 
+@pytest.mark.slow  # a reverse-mode compile of the closed loop (~30 s)
 def test_grad_wrt_pid_gain_matches_finite_differences():
     a = STAIR[:50]
 

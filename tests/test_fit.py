@@ -56,6 +56,7 @@ def test_parse_names():
     assert labels == ["V_i", "x_film[0]", "x_film[1]", "eta_p[2]"]
 
 
+@pytest.mark.slow  # a Gauss-Newton fit through the closed loop (~20 s)
 def test_full_loss_recovers_planted_parameters(record):
     res = fit_parameters(record, NAMES, start=START, truth=TRUTH, loss="full",
                          integrator=INTEGRATOR)

@@ -85,6 +85,7 @@ def test_new_shapes_in_the_simulators():
     assert np.asarray(tr.label)[12] == 1  # the offset alone labels the sample
 
 
+@pytest.mark.slow  # three simulator paths compiled again (~20 s)
 def test_nominal_multiplicative_path_bit_for_bit():
     """Multiplicative faults carry no new leaf (the program, hence every number, is the
     one without the new shapes), read exactly y·(1 + f) with noise off, and agree to

@@ -115,6 +115,7 @@ def _toy_detector():
     return fdi.Detector(model, fdi.Thresholds.symmetric(jnp.ones(4)), None, 0.9)
 
 
+@pytest.mark.slow  # the forward-mode trajectory and its differences (~20 s)
 def test_trajectory_signature_against_finite_differences(ctrl, throttle):
     # autodiff through the forward-mode loop against central differences through the
     # library's own closed loop (`simulate_closed_loop`) and detector (`diagnose`)

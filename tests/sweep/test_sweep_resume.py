@@ -71,6 +71,7 @@ def test_chunk_store_commits_resumes_and_refuses(tmp_path):
     assert fresh.missing() == [0, 1, 2] and not chunk_path(fresh.dir, 2).exists()
 
 
+@pytest.mark.slow  # two more runs of the tiny sweep (~25 s)
 def test_resume_refuses_changed_config_or_detector(tiny, tmp_path):
     out = tmp_path / "out"
     sweep.main(tiny["config"], out, verbose=False)
@@ -92,6 +93,7 @@ def test_resume_refuses_changed_config_or_detector(tiny, tmp_path):
     assert fresh["timings"]["chunks_reused"] == 0
 
 
+@pytest.mark.slow  # a command-line run killed after its first chunk
 def test_resume_after_kill(killed, tmp_path):
     """A sweep SIGKILLed after its first chunk, resumed: the finished chunks are not run
     again, and scenarios.csv and summary.json equal an uninterrupted run's (but for the
