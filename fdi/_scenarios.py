@@ -8,6 +8,7 @@ PRBS amplitude on the fuel (0 = plain RAS throttle) and a noise level. `run_scen
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -89,26 +90,78 @@ def make_batch(seeds: Sequence[int], faults: Sequence[mj.FaultSet], prbs_amplitu
 
 def run_scenario(params, controller, key, faults, prbs_amplitude, noise, *, n_samples: int,
                  dt: float, schedule: dict | None = None,
-                 integrator: mj.Integrator = mj.Integrator()) -> mj.Trajectory:
+                 integrator: mj.Integrator = mj.Integrator(),
+                 plant: mj.Plant | None = None) -> mj.Trajectory:
     """One closed-loop scenario: RAS throttle (bounds in `schedule`) plus a PRBS of
-    `prbs_amplitude` on the fuel, sensor noise `noise`."""
+    `prbs_amplitude` on the fuel, sensor noise `noise`, on the plant `plant`
+    (`mvem_jax.make_plant`; None: the model). A plant's dispersion is not drawn here:
+    the engine is `params`."""
     k_sched, k_noise = jax.random.split(key)
     sched = mj.make_schedule("prbs", k_sched, n_samples, amplitude_kg_s=prbs_amplitude,
                              **(schedule or {}))
     return mj.simulate_closed_loop(params, controller, sched.throttle_deg,
                                    fuel_offset_kg_s=sched.fuel_offset_kg_s, dt=dt,
                                    faults=faults, noise=noise, key=k_noise,
-                                   integrator=integrator)
+                                   integrator=integrator, plant=plant)
+
+
+class _StaticPlant:
+    """A concrete `Plant` as a static (hashed) argument of a compiled runner, so that the
+    simulators see its values and switch on only the departures it has (a traced plant
+    runs them all). Equal by value."""
+
+    def __init__(self, plant: mj.Plant):
+        self.plant = plant
+        self._key = (plant.dispersion, *((n, np.shape(x), str(np.asarray(x).dtype),
+                                          np.asarray(x).tobytes())
+                                         for n, x in _plant_arrays(plant)))
+
+    def __hash__(self):
+        return hash(self._key)
+
+    def __eq__(self, other):
+        return isinstance(other, _StaticPlant) and self._key == other._key
+
+
+def _plant_arrays(plant):
+    return [(f.name, getattr(plant, f.name)) for f in dataclasses.fields(plant)
+            if f.name != "dispersion"]
+
+
+def _static_plant(plant):
+    """`plant` for a compiled runner: None for None, a concrete one static
+    (`_StaticPlant`), a traced one as it is."""
+    if plant is None:
+        return None
+    if not isinstance(plant, mj.Plant):
+        raise TypeError(f"plant must be a Plant (mvem_jax.make_plant) or None, got "
+                        f"{type(plant).__name__}")
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(plant)):
+        return plant
+    return _StaticPlant(plant)
+
+
+def _unwrap(plant):
+    return plant.plant if isinstance(plant, _StaticPlant) else plant
+
+
+def run_scenarios(params, controller, batch: ScenarioBatch, *, n_samples: int, dt: float,
+                  schedule: dict | None = None, integrator: mj.Integrator = mj.Integrator(),
+                  plant: mj.Plant | None = None) -> mj.Trajectory:
+    """All scenarios of `batch` in one compiled, vmapped call (leading axis B), on the
+    plant `plant` (shared by the batch; None: the model)."""
+    return _run_scenarios(params, controller, batch, n_samples=n_samples, dt=dt,
+                          schedule=schedule, integrator=integrator,
+                          plant=_static_plant(plant))
 
 
 @eqx.filter_jit
-def run_scenarios(params, controller, batch: ScenarioBatch, *, n_samples: int, dt: float,
-                  schedule: dict | None = None,
-                  integrator: mj.Integrator = mj.Integrator()) -> mj.Trajectory:
-    """All scenarios of `batch` in one compiled, vmapped call (leading axis B)."""
+def _run_scenarios(params, controller, batch, *, n_samples, dt, schedule, integrator, plant):
+    plant = _unwrap(plant)
     return jax.vmap(lambda k, f, a, z: run_scenario(
         params, controller, k, f, a, z, n_samples=n_samples, dt=dt, schedule=schedule,
-        integrator=integrator))(batch.keys, batch.faults, batch.prbs_amplitude, batch.noise)
+        integrator=integrator, plant=plant))(batch.keys, batch.faults, batch.prbs_amplitude,
+                                             batch.noise)
 
 
 def _draw_inputs(key, faults, prbs_amplitude, *, n_samples: int, schedule: dict | None):
@@ -119,26 +172,36 @@ def _draw_inputs(key, faults, prbs_amplitude, *, n_samples: int, schedule: dict 
     return sched.throttle_deg, sched.fuel_offset_kg_s, k_noise
 
 
-@eqx.filter_jit
 def run_scenarios_batched(params, controller, batch: ScenarioBatch, *, n_samples: int,
                           dt: float, noise: float, schedule: dict | None = None,
                           integrator: mj.Integrator = mj.Integrator(),
-                          options: mj.ModelOptions = mj.ModelOptions()) -> mj.Trajectory:
+                          options: mj.ModelOptions = mj.ModelOptions(),
+                          plant: mj.Plant | None = None) -> mj.Trajectory:
     """`run_scenarios` on the structure-of-arrays kernel `mvem_jax.simulate_closed_loop_batch`
     (the same scenarios, equal to rounding, several times faster on a CPU).
 
     The kernel shares one noise level over the batch: `noise` (relative std) replaces
     `batch.noise`. The noise-free outputs of every scenario are in `y_true`.
     `params` may carry a leading batch axis on its fields (one engine per scenario,
-    `mvem_jax.sample_fleet`); `options` selects the model's structure.
-    `integrator` must be the fast path (the default)."""
+    `mvem_jax.sample_fleet`); `options` selects the model's structure; `plant` (a
+    `mvem_jax.Plant`, shared, or with a leading batch axis, `mvem_jax.stack_plants`) the
+    plant's departures from the model (its dispersion is not drawn here: the engines are
+    `params`). `integrator` must be the fast path (the default)."""
+    return _run_batched(params, controller, batch, n_samples=n_samples, dt=dt, noise=noise,
+                        schedule=schedule, integrator=integrator, options=options,
+                        plant=_static_plant(plant))
+
+
+@eqx.filter_jit
+def _run_batched(params, controller, batch, *, n_samples, dt, noise, schedule, integrator,
+                 options, plant):
     throttle, offset, k_noise = jax.vmap(
         lambda k, f, a: _draw_inputs(k, f, a, n_samples=n_samples, schedule=schedule))(
         batch.keys, batch.faults, batch.prbs_amplitude)
     return mj.simulate_closed_loop_batch(params, controller, throttle, fuel_offset_kg_s=offset,
                                          dt=dt, faults=batch.faults, noise=noise, key=k_noise,
                                          integrator=integrator, options=options,
-                                         record="outputs")
+                                         record="outputs", plant=_unwrap(plant))
 
 
 def inputs_of(traj: mj.Trajectory) -> jax.Array:

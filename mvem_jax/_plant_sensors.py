@@ -85,7 +85,9 @@ def ego_filter_start(chain: SensorChain, afr0, dtype):
     d = jnp.round(d * 1e6) * 1e-6  # 0.3/0.1 is 2.9999999999999996 samples: 3
     m = jnp.floor(d)
     f = d - m
-    j = jnp.arange(chain.taps, dtype=dtype).reshape((chain.taps,) + (1,) * jnp.ndim(d))
+    # the picks broadcast over the line's batch axis, also for a delay shared by the batch
+    nd = max(jnp.ndim(d), jnp.ndim(afr0))
+    j = jnp.arange(chain.taps, dtype=dtype).reshape((chain.taps,) + (1,) * nd)
     pick = lambda i: jnp.where(j == m + i, 1.0, 0.0)  # line[m + i]
     w_now = (1.0 - f) * pick(0) + f * pick(1)  # v(t_k)
     w_mid = pick(1)  # v at t_{k-1} + f·dt: u_{k-1-m}

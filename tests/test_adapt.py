@@ -6,6 +6,7 @@ adaptive detector with its correction pinned at zero against `fdi.diagnose`.
 """
 
 import json
+from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -280,3 +281,55 @@ def test_robustness_command_line_checks_its_arguments(tmp_path, capsys):
     blocker.write_text("")
     assert main(["robustness", "--quick", "--out", str(blocker)]) == 2  # before any work
     assert "--out" in capsys.readouterr().err
+
+
+def test_robustness_plant_flag_is_checked_and_recorded(tmp_path, capsys):
+    from fdi.commands import robustness
+    from fdi.commands.cli import build_parser, main
+
+    p = build_parser()
+    assert p.parse_args(["robustness", "--out", "x"]).plant == "nominal"
+    assert p.parse_args(["robustness", "--out", "x", "--plant", "mismatched, adiabatic"]
+                        ).plant == "mismatched,adiabatic"
+    with pytest.raises(SystemExit) as e:
+        main(["robustness", "--out", str(tmp_path), "--plant", "mismatch"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "argument --plant:" in err and "did you mean 'mismatched'" in err
+    plant, info = robustness._plant("mismatched")
+    assert plant.dispersion == () and float(plant.film_weight) == 1.0  # the fleets disperse
+    assert float(plant.ego_lag_s) == 0.15 and info["presets"] == ["mismatched"]
+    assert info["fields"]["film_weight"] == 1.0 and info["dispersion"].startswith("not drawn")
+    assert robustness._plant("nominal") == (None, {"presets": ["nominal"], "fields":
+                                                   mj.Plant().describe(), "dispersion": "none"})
+    assert robustness._plant("dispersion")[0] is None  # nothing left but the dispersion
+    with pytest.raises(ValueError, match="did you mean 'slow_ego'"):  # before any training
+        robustness.main(plant="slow_eg", out_dir=tmp_path / "r", verbose=False)
+
+
+@pytest.mark.slow
+def test_robustness_runs_every_group_on_the_plant(tmp_path, monkeypatch):
+    """A tiny study on the slow-EGO plant with the saved quick detector: every closed-loop
+    batch gets that plant, and robustness.json records it."""
+    from fdi.commands import robustness
+
+    seen = []
+    run = fdi.run_scenarios_batched
+
+    def spy(*args, plant=None, **kw):
+        seen.append(plant)
+        return run(*args, plant=plant, **kw)
+
+    monkeypatch.setattr(fdi, "run_scenarios_batched", spy)
+    cfg = robustness.Config(n_engines=2, n_ramp_engines=1)
+    res = robustness.main(seed=0, out_dir=tmp_path, config=cfg, plant="slow_ego",
+                          detector_dir=Path(__file__).parent / "data" / "detector_quick",
+                          verbose=False)
+    data = json.loads((tmp_path / "robustness.json").read_text())
+    groups = len(robustness.DISPERSION_LEVELS) + len(robustness.MISMATCHES) + 2
+    assert len(seen) == groups
+    assert all(float(p.ego_lag_s) == 0.15 and float(p.ego_delay_s) == 0.1 for p in seen)
+    assert data["config"]["plant"]["presets"] == ["slow_ego"] == res["config"]["plant"][
+        "presets"]
+    assert data["config"]["plant"]["fields"]["ego_delay_s"] == 0.1
+    for block in [*data["levels"], *data["mismatch"].values()]:
+        assert {"far_fault_free", "detection_probability"} <= set(block["adapted"])

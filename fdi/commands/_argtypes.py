@@ -59,3 +59,19 @@ def integer(lo: int | None = None, hi: int | None = None):
 
 SEED = integer(0, 2**32 - 1)
 """A PRNG seed: an integer in [0, 2**32 - 1]."""
+
+
+def plant_presets(text: str) -> str:
+    """Preset names of `mvem_jax.PLANT_PRESETS`, comma-separated (`mvem_jax.make_plant`
+    combines them); an unknown one fails with a did-you-mean. Returns the names joined by
+    commas, without spaces."""
+    import mvem_jax as mj
+
+    try:
+        mj.make_plant(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e).removeprefix("plant: ")) from None
+    return ",".join(n.strip() for n in text.split(","))
+
+
+plant_presets.__name__ = "plant presets"

@@ -11,6 +11,10 @@ fraction of isolated faulty samples, docs/scoring.md) and `mean_delay_s` (mean d
 detected faults). A ramp fault (each of the six kinds growing linearly from 0 to its paper
 magnitude over 60 s) is run on the most dispersed fleet and on the nominal engine.
 
+`--plant` runs every group on a plant variant (`mvem_jax.make_plant`: e.g. Hendricks'
+fuel-film map, a slow EGO sensor, coloured noise) on top of its engines; a preset's
+parameter dispersion is not drawn (the fleets of `levels` are the study's dispersion).
+
 Every evaluation run uses keys derived from `jax.random.fold_in` of the seed with tags no
 training step used (the detector was trained, and its bands chosen, on integer seeds of
 `reproduce`'s plan); the JSON's `config.data_roles` says which data chose what.
@@ -31,7 +35,7 @@ from tqdm.auto import tqdm
 import fdi
 import mvem_jax as mj
 
-from ._argtypes import SEED
+from ._argtypes import SEED, plant_presets
 
 DISPERSION_LEVELS = (0.0, 0.01, 0.02, 0.05, 0.10)
 # Relative std of each dispersed parameter at a level = the level. Engine-to-engine
@@ -68,13 +72,13 @@ class Config:
         return cls(n_engines=12, n_ramp_engines=4)
 
 
-def _simulate(P_batch, ctrl, keys, faults, cfg: Config, options):
+def _simulate(P_batch, ctrl, keys, faults, cfg: Config, options, plant):
     """The closed-loop batch kernel over engines, keys and fault sets (one scenario each):
-    RAS throttle, no PRBS on the fuel."""
+    RAS throttle, no PRBS on the fuel, on `plant` (None: the model)."""
     b = keys.shape[0]
     batch = fdi.ScenarioBatch(keys, faults, np.zeros(b), np.full(b, cfg.noise))
     tr = fdi.run_scenarios_batched(P_batch, ctrl, batch, n_samples=cfg.n_samples, dt=cfg.dt,
-                                   noise=cfg.noise, options=options)
+                                   noise=cfg.noise, options=options, plant=plant)
     ok = np.asarray(tr.ok)
     if not ok.all():
         raise RuntimeError(f"closed-loop simulation failed for {int((~ok).sum())} of "
@@ -103,12 +107,12 @@ def _detectors(det, cfg: Config):
     return {"nominal": nominal, "adapted": adapted}
 
 
-def _group(det_fns, P_batch, ctrl, key, cfg: Config, options) -> dict:
+def _group(det_fns, P_batch, ctrl, key, cfg: Config, options, plant) -> dict:
     """One group of engines: a Table 4 sequence and a fault-free run per engine."""
     n = cfg.n_engines
     faults = fdi.stack_faults([_table4(cfg)] * n + [mj.no_faults()] * n)
     P2 = jax.tree.map(lambda x: np.concatenate([x, x]), P_batch)
-    tr = _simulate(P2, ctrl, jax.random.split(key, 2 * n), faults, cfg, options)
+    tr = _simulate(P2, ctrl, jax.random.split(key, 2 * n), faults, cfg, options, plant)
     U, Y, labels = fdi.inputs_of(tr), tr.y_meas, np.asarray(tr.label)
     out = {}
     for name, fn in det_fns.items():
@@ -118,13 +122,13 @@ def _group(det_fns, P_batch, ctrl, key, cfg: Config, options) -> dict:
     return out
 
 
-def _ramp_group(det_fns, P_batch, ctrl, key, cfg: Config) -> dict:
+def _ramp_group(det_fns, P_batch, ctrl, key, cfg: Config, plant) -> dict:
     m = cfg.n_ramp_engines
     names = list(mj.FAULT_NAMES)
     faults = fdi.stack_faults([_ramp(nm, cfg) for nm in names for _ in range(m)])
     P = jax.tree.map(lambda x: np.concatenate([np.asarray(x)[:m]] * len(names)), P_batch)
     tr = _simulate(P, ctrl, jax.random.split(key, m * len(names)), faults, cfg,
-                   _options({}))
+                   _options({}), plant)
     U, Y = fdi.inputs_of(tr), tr.y_meas
     return {dname: fdi.score_ramps(fn(U, Y)[0], names, onset=cfg.ramp_onset, warmup=cfg.learn,
                                    dt=cfg.dt, ramp_s=cfg.ramp_s, magnitudes=mj.PAPER_MAGNITUDES)
@@ -133,6 +137,20 @@ def _ramp_group(det_fns, P_batch, ctrl, key, cfg: Config) -> dict:
 
 def _options(kw):
     return mj.ModelOptions(**kw)
+
+
+def _plant(presets: str):
+    """The plant of every group and its record: `(Plant or None, JSON block)`; the
+    nominal plant is None (the model's code), a preset's dispersion is dropped."""
+    plant = mj.make_plant(presets)  # a ValueError names an unknown preset
+    names = [n.strip() for n in presets.split(",")]
+    info = {"presets": names, "fields": plant.describe(),
+            "dispersion": "not drawn: the engines are the fleets of each group"
+                          if plant.dispersion else "none"}
+    run = dataclasses.replace(plant, dispersion=())
+    off = all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(run),
+                                                   jax.tree.leaves(mj.Plant())))
+    return (None if off else run), info
 
 
 def _figure(out: Path, result: dict) -> str:
@@ -159,7 +177,9 @@ def _figure(out: Path, result: dict) -> str:
         ax.set_title(label)
         ax.grid(alpha=0.3)
     axes[0].legend()
-    fig.suptitle("Detector trained on the nominal engine, on fleets of engines "
+    presets = ",".join(result["config"]["plant"]["presets"])
+    on = "" if presets == "nominal" else f" on the plant {presets}"
+    fig.suptitle(f"Detector trained on the nominal engine, on fleets of engines{on} "
                  "(FAR floored at 1e-5 on the log axis)")
     fig.tight_layout()
     mj.save_figure(fig, out / "robustness.png")
@@ -179,18 +199,21 @@ def _done_when(result: dict) -> dict:
 
 def main(*, quick: bool = False, seed: int = 0, out_dir="results/robustness",
          detector_dir=None, config: Config | None = None, controller: str = "paper",
-         verbose: bool = True) -> dict:
+         plant: str = "nominal", verbose: bool = True) -> dict:
     """Run the study; write `out_dir/robustness.json` and `out_dir/robustness.png`.
 
     `detector_dir`: load the detector saved there (`fdi.save_detector`) instead of training
     the nominal one with `reproduce`'s `train` (quick settings with `quick`).
     `controller`: the ECU's PID on every engine (`mvem_jax.CONTROLLERS`), also the one the
     nominal detector is trained under.
+    `plant`: preset names (`mvem_jax.make_plant`, comma-separated) of the plant every group
+    runs on (module docstring; recorded in `config.plant`).
 
     **Returns:** the result dict (also written to `robustness.json`)."""
     jax.config.update("jax_enable_x64", True)
 
     out = mj.output_dir(out_dir)
+    run_plant, plant_info = _plant(plant)  # before any work: a bad name fails now
     cfg = config or (Config.quick() if quick else Config())
     t0 = time.perf_counter()
     rcfg = dataclasses.replace(fdi.TrainConfig.quick() if quick else fdi.TrainConfig(),
@@ -225,19 +248,20 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/robustness",
                 P = mj.sample_fleet(k_fleet, n, {p: what for p in DISPERSED})
                 key = jax.random.fold_in(jax.random.fold_in(root, _TAG_EVAL), i)
                 levels.append({"dispersion": what, **_group(fns, P, ctrl, key, cfg,
-                                                            _options({}))})
+                                                            _options({}), run_plant)})
             elif kind == "mismatch":
                 P = mj.sample_fleet(k_fleet, n, {})
                 key = jax.random.fold_in(jax.random.fold_in(root, _TAG_MISMATCH), i)
                 mismatch[what] = dict(_group(fns, P, ctrl, key, cfg,
-                                             _options(MISMATCHES[what])),
+                                             _options(MISMATCHES[what]), run_plant),
                                       options=MISMATCHES[what])
             else:
                 P = mj.sample_fleet(k_fleet, max(n, cfg.n_ramp_engines),
                                  {p: what for p in DISPERSED})
                 key = jax.random.fold_in(jax.random.fold_in(root, _TAG_RAMP), i)
                 name = "largest_dispersion" if what > 0 else "nominal_engine"
-                ramp[name] = dict(_ramp_group(fns, P, ctrl, key, cfg), dispersion=what)
+                ramp[name] = dict(_ramp_group(fns, P, ctrl, key, cfg, run_plant),
+                                  dispersion=what)
     ramp["protocol"] = (f"each fault kind alone, growing linearly from 0 at sample "
                         f"{cfg.ramp_onset} to its paper magnitude over {cfg.ramp_s:g} s "
                         "(FaultSet.ramp_s), then permanent; detected = any alarm after the "
@@ -264,6 +288,7 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/robustness",
                        f"(commissioning); grace {cfg.grace} samples after each fault; "
                        "far_fault_free on the fault-free runs, detection_probability, fia "
                        "and mean_delay_s on the Table 4 sequences (fdi.summarise_scenario)",
+            "plant": plant_info,
             "detector": det_info,
             "data_roles": {
                 "detector (model, bands, classifier)": "fdi.train_detector's seeds "
@@ -314,11 +339,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--pid", choices=mj.CONTROLLERS, default="paper",
                    help="the ECU's PID on every engine (and the one the nominal detector is "
                         "trained under): the paper's eq. 11 or the SIMC-tuned PI")
+    p.add_argument("--plant", type=plant_presets, default="nominal", metavar="NAME[,NAME...]",
+                   help="run every group on this plant variant, presets combined with "
+                        f"commas: {', '.join(mj.PLANT_NAMES)} (a preset's dispersion is not "
+                        "drawn: the fleets are the study's dispersion)")
     p.set_defaults(func=cmd_robustness)
     return p
 
 
 def cmd_robustness(args) -> int:
     main(quick=args.quick, seed=args.seed, out_dir=args.out, detector_dir=args.detector,
-         controller=args.pid)
+         controller=args.pid, plant=args.plant)
     return 0

@@ -3,9 +3,12 @@
 An `EngineSpec` makes the *plant* of every scenario a member of a fleet: its
 `EngineParams` are the nominal ones with the named parameters dispersed
 (`mvem_jax.sample_fleet`, a relative std per parameter), and it may run other model
-options than the detector's model (`pressure_form`, `delay_mode`) and real sensors (lags,
-quantisation). The detector and the ECU keep the nominal engine (they were trained and
-calibrated on it).
+options than the detector's model (`pressure_form`, `delay_mode`), real sensors (lags,
+quantisation) and the departures of named plant variants (`plant`: presets of
+`mvem_jax.make_plant`, e.g. Hendricks' fuel-film map, a slow EGO sensor, coloured noise).
+The detector and the ECU keep the nominal engine (they were trained and calibrated on
+it). A preset's dispersion (`"dispersion"`, part of `"mismatched"`) is the fleet's
+dispersion (`EngineSpec.dispersed`), drawn like an explicit one; a spec may not have both.
 
 **The draw.** Scenario i (its index in the grid, `make_grid`'s order) gets the engine
 `sample_fleet(fold_in(fold_in(key(seed), ENGINE_STREAM), i), 1, dispersion)`: one
@@ -19,7 +22,10 @@ every process of a multi-process run see the same engine.
 **The kernel.** `plant_params` puts a chunk's per-scenario fields into the shared
 `EngineParams` (`simulate_closed_loop_batch` takes such a mix; under the `vmap`
 rollout each scenario gets its own engine). Without an `EngineSpec` the grid carries
-`engine=None` and every plant is the nominal engine.
+`engine=None` and every plant is the nominal engine. The presets' other departures travel
+as names (`SweepSpec.plant`, static): the kernel builds the concrete `mvem_jax.Plant`, so
+the simulators run only the departures it has, and the nominal plant runs the model's
+code unchanged.
 """
 
 from __future__ import annotations
@@ -50,6 +56,12 @@ class EngineSpec:
     - `sensor_lag_s` [s], `sensor_resolution` [rpm, bar, K, -]: the plant's sensor
       lags and quantisation steps (`mvem_jax.SensorOptions`), one per output in
       `mvem_jax.OUTPUT_NAMES` order (speed, pressure, temperature, AFR); 0 = off.
+    - `plant`: names of `mvem_jax.PLANT_PRESETS` (a tuple, or a comma-separated string),
+      combined as `mvem_jax.make_plant` combines them; default `("nominal",)`, the model.
+      A preset with a dispersion (`"dispersion"`, `"mismatched"`) gives the fleet its
+      dispersion: `dispersion` must then be empty (a `ValueError` otherwise). The
+      `"adiabatic"` preset runs the adiabatic manifold (`options`), whatever
+      `pressure_form` says.
     """
 
     dispersion: tuple[tuple[str, float], ...] = ()
@@ -58,20 +70,42 @@ class EngineSpec:
     delay_mode: str = "lag"
     sensor_lag_s: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     sensor_resolution: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    plant: tuple[str, ...] = ("nominal",)
 
     def __post_init__(self):
         if self.distribution not in DISTRIBUTIONS:
             raise ValueError(f"distribution must be one of {DISTRIBUTIONS}, got "
                              f"{self.distribution!r}")
+        names = self.plant.split(",") if isinstance(self.plant, str) else self.plant
+        if not isinstance(names, tuple | list) or not all(isinstance(n, str) for n in names):
+            raise ValueError(f"EngineSpec.plant must be preset names (a tuple of str or "
+                             f"\"a,b\"), got {self.plant!r}")
+        object.__setattr__(self, "plant", tuple(n.strip() for n in names))
+        try:
+            disp = mj.make_plant(self.plant).dispersion
+        except ValueError as e:  # "plant: unknown preset 'x'; did you mean ...?"
+            raise ValueError(f"EngineSpec.{e}") from None
+        if disp and self.dispersion:
+            raise ValueError(f"EngineSpec: the plant {','.join(self.plant)!r} disperses the "
+                             "parameters itself (preset 'dispersion'); give no dispersion "
+                             "with it, or drop that preset")
+
+    @property
+    def dispersed(self) -> tuple[tuple[str, float], ...]:
+        """The fleet's dispersion, `((name, relative std), ...)` sorted by name: the
+        `dispersion` field, or the plant's presets' when the field is empty."""
+        return self.dispersion or tuple(sorted(mj.make_plant(self.plant).dispersion))
 
     @property
     def names(self) -> tuple[str, ...]:
         """The dispersed parameters (`param_columns` names their columns)."""
-        return tuple(n for n, _ in self.dispersion)
+        return tuple(n for n, _ in self.dispersed)
 
     @property
     def options(self) -> mj.ModelOptions:
-        return mj.ModelOptions(pressure_form=self.pressure_form, delay_mode=self.delay_mode)
+        """The plant's model options (adiabatic with the `"adiabatic"` preset)."""
+        form = "adiabatic" if "adiabatic" in self.plant else self.pressure_form
+        return mj.ModelOptions(pressure_form=form, delay_mode=self.delay_mode)
 
     @property
     def sensors(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -79,12 +113,15 @@ class EngineSpec:
         return (tuple(self.sensor_lag_s), tuple(self.sensor_resolution))
 
     def as_dict(self) -> dict:
-        """The spec as plain JSON data: `dispersion` as `{name: std}`, the sensors as
-        `{output name: value}` in `mvem_jax.OUTPUT_NAMES` order."""
-        return {"dispersion": dict(self.dispersion), "distribution": self.distribution,
-                "pressure_form": self.pressure_form, "delay_mode": self.delay_mode,
+        """The spec as plain JSON data: `dispersion` (the drawn one, `dispersed`) as
+        `{name: std}`, `pressure_form` the plant's (`options`), the sensors as
+        `{output name: value}` in `mvem_jax.OUTPUT_NAMES` order, `plant` the preset names
+        as a list."""
+        return {"dispersion": dict(self.dispersed), "distribution": self.distribution,
+                "pressure_form": self.options.pressure_form, "delay_mode": self.delay_mode,
                 "sensor_lag_s": dict(zip(mj.OUTPUT_NAMES, self.sensor_lag_s)),
-                "sensor_resolution": dict(zip(mj.OUTPUT_NAMES, self.sensor_resolution))}
+                "sensor_resolution": dict(zip(mj.OUTPUT_NAMES, self.sensor_resolution)),
+                "plant": list(self.plant)}
 
 
 NO_SENSORS = ((0.0,) * 4, (0.0,) * 4)
@@ -130,13 +167,14 @@ def _drawer(dispersion: tuple, distribution: str, base: mj.EngineParams | None):
 
 def draw_engines(engine: EngineSpec, seed: int, index, base: mj.EngineParams | None = None
                  ) -> dict[str, np.ndarray] | None:
-    """The dispersed fields of the engines of the scenarios `index` (1-D ints), each a
-    NumPy array with a leading axis `len(index)` in the dtype of `base`'s field; `None`
-    when nothing is dispersed. A `ValueError` (from `sample_fleet`) when a dispersion
-    would put too many draws outside a parameter's physical range."""
-    if not engine.dispersion:
+    """The dispersed fields (`EngineSpec.dispersed`) of the engines of the scenarios
+    `index` (1-D ints), each a NumPy array with a leading axis `len(index)` in the dtype
+    of `base`'s field; `None` when nothing is dispersed. A `ValueError` (from
+    `sample_fleet`) when a dispersion would put too many draws outside a parameter's
+    physical range."""
+    if not engine.dispersed:
         return None
-    draw = _drawer(engine.dispersion, engine.distribution, base)
+    draw = _drawer(engine.dispersed, engine.distribution, base)
     index = np.asarray(index, np.int64).reshape(-1)
     n = index.size
     padded = np.zeros(max(-(-n // DRAW_BLOCK), 1) * DRAW_BLOCK, np.uint32)

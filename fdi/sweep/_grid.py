@@ -86,6 +86,8 @@ class SweepSpec:
     - `options`, `sensors`: the plant's `mvem_jax.ModelOptions` and its sensors
       `((lag_s,) * 4, (resolution,) * 4)` (`EngineSpec.options`, `EngineSpec.sensors`);
       the detector keeps the model it was trained with.
+    - `plant`: the plant's preset names (`EngineSpec.plant`; `mvem_jax.make_plant`), the
+      same for every scenario; their dispersion is the grid's (`make_grid`).
     """
 
     n_samples: int = 2070
@@ -101,10 +103,19 @@ class SweepSpec:
     block_size: int = 128
     options: mj.ModelOptions = mj.ModelOptions()
     sensors: tuple = NO_SENSORS
+    plant: tuple[str, ...] = ("nominal",)
 
     def __post_init__(self):
         if self.rollout not in ROLLOUTS:
             raise ValueError(f"rollout must be one of {ROLLOUTS}, got {self.rollout!r}")
+        if isinstance(self.plant, str):
+            object.__setattr__(self, "plant", tuple(n.strip() for n in self.plant.split(",")))
+        mj.make_plant(self.plant)  # a ValueError names an unknown preset
+
+    def make_plant(self) -> mj.Plant:
+        """The scenarios' `mvem_jax.Plant` (its dispersion is drawn into the grid, not
+        here)."""
+        return mj.make_plant(self.plant)
 
 
 class ScenarioGrid(eqx.Module):
@@ -145,10 +156,14 @@ def make_grid(faults: Sequence[FaultAxis], schedules: Sequence[ScheduleAxis], n_
     schedule → seed (seed fastest). Onsets and durations are resolved to whole samples
     (round(t / dt)); the window is cut at the end of the run. With an `engine` that
     disperses parameters, scenario i's plant is drawn from `spec.seed` and i
-    (`draw_engines`); its options and sensors must be `spec`'s."""
-    if engine is not None and (engine.options, engine.sensors) != (spec.options,
-                                                                    spec.sensors):
-        raise ValueError("`spec.options` and `spec.sensors` must be the engine's")
+    (`draw_engines`); its options, sensors and plant must be `spec`'s."""
+    if engine is not None and (engine.options, engine.sensors, engine.plant) != (
+            spec.options, spec.sensors, spec.plant):
+        raise ValueError("`spec.options`, `spec.sensors` and `spec.plant` must be the "
+                         "engine's")
+    if engine is None and mj.make_plant(spec.plant).dispersion:
+        raise ValueError(f"`spec.plant` {','.join(spec.plant)!r} disperses the engines: "
+                         "give its `EngineSpec` (`engine`), which draws them")
     if spec.staircase != all(s.kind == "staircase" for s in schedules):
         raise ValueError("`spec.staircase` must be True exactly when every schedule is a "
                          "staircase")

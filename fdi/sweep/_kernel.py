@@ -124,9 +124,10 @@ def scenario_inputs(sc: ScenarioGrid, spec: SweepSpec, dtype):
 def simulate_one(params, controller, sc: ScenarioGrid, spec: SweepSpec) -> mj.Trajectory:
     """The closed-loop rollout of one scenario by `run_scenario` (the `"vmap"` rollout
     and the reference of the batched one) on the scenario's plant (`sc.engine`,
-    `spec.options`)."""
+    `spec.options`, `spec.sensors`, `spec.plant`)."""
     dtype = jnp.result_type(params.p_a)
     params = plant_params(params, sc.engine)
+    plant = spec.make_plant()
     key = jax.random.fold_in(jax.random.key(spec.seed), sc.seed)
     faults = _fault_set(sc, spec.dt, dtype)
     if spec.staircase or spec.options != mj.ModelOptions() or spec.sensors != NO_SENSORS:
@@ -137,12 +138,12 @@ def simulate_one(params, controller, sc: ScenarioGrid, spec: SweepSpec) -> mj.Tr
                                        dt=spec.dt, faults=faults,
                                        noise=jnp.asarray(spec.noise, dtype), key=k_noise,
                                        options=spec.options, integrator=spec.integrator,
-                                       sensors=sensor_options(spec.sensors))
+                                       sensors=sensor_options(spec.sensors), plant=plant)
     schedule = dict(low_deg=sc.low_deg.astype(dtype), high_deg=sc.high_deg.astype(dtype),
                     hold_min_samples=sc.hold_min, hold_max_samples=sc.hold_max)
     return run_scenario(params, controller, key, faults, sc.amplitude.astype(dtype),
                         jnp.asarray(spec.noise, dtype), n_samples=spec.n_samples, dt=spec.dt,
-                        schedule=schedule, integrator=spec.integrator)
+                        schedule=schedule, integrator=spec.integrator, plant=plant)
 
 
 def simulate_chunk(params, controller, chunk: ScenarioGrid, spec: SweepSpec,
@@ -162,7 +163,7 @@ def simulate_chunk(params, controller, chunk: ScenarioGrid, spec: SweepSpec,
         plant_params(params, chunk.engine), controller, throttle, fuel_offset_kg_s=offset,
         dt=spec.dt, faults=faults, noise=jnp.asarray(spec.noise, dtype), key=k_noise,
         options=spec.options, sensors=sensor_options(spec.sensors),
-        integrator=spec.integrator, record="outputs",
+        integrator=spec.integrator, record="outputs", plant=spec.make_plant(),
         block_size=spec.block_size, mesh=mesh)
 
 

@@ -97,7 +97,7 @@ def test_engine_keys_and_defaults():
     assert cfg.as_dict()["engine"] == {
         "dispersion": {"I_ac": 0.05, "V_i": 0.03, "eta_lam": 0.02},
         "distribution": "normal", "pressure_form": "adiabatic", "delay_mode": "lag",
-        "sensor_lag_s": off, "sensor_resolution": off}
+        "sensor_lag_s": off, "sensor_resolution": off, "plant": ["nominal"]}
     assert cfg.engine.sensors == ((0.0,) * 4, (0.0,) * 4)
     every = _parse(HEAD + '[engine]\ndispersion = { k_b = 0 }\ndistribution = "uniform"\n'
                    'pressure_form = "isothermal"\ndelay_mode = "none"\n'
@@ -340,7 +340,8 @@ def test_absent_or_default_engine_is_the_nominal_sweep(fleet_runs):
     off = {"speed": 0.0, "pressure": 0.0, "temperature": 0.0, "afr": 0.0}
     assert se["config"]["engine"] == {"dispersion": {}, "distribution": "normal",
                                       "pressure_form": "isothermal", "delay_mode": "lag",
-                                      "sensor_lag_s": off, "sensor_resolution": off}
+                                      "sensor_lag_s": off, "sensor_resolution": off,
+                                      "plant": ["nominal"]}
     assert json.dumps(_comparable(sp), sort_keys=True) == \
         json.dumps(_comparable(se), sort_keys=True)
     assert se["fleet"]["far_fault_free"] is not None

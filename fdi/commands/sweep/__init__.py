@@ -9,9 +9,10 @@ this writes:
 - `DIR/scenarios.csv`: one row per scenario (fault, magnitude, onset_s, seed,
   schedule_id, status, detected, delay_s, tdr, far, isolated_as, isolated,
   isolation_delay_s; then duration_s, noise, peak_score, scenario; with an `[engine]`
-  table that disperses parameters, then one `param_<name>` column per dispersed
-  parameter, the value the scenario's plant used: `param_V_i`, or `param_<name>_<i>`
-  per component of a coefficient vector, e.g. `param_eta_lam_0`);
+  table that disperses parameters (its `dispersion` or its `plant`'s), then one
+  `param_<name>` column per dispersed parameter, the value the scenario's plant used:
+  `param_V_i`, or `param_<name>_<i>` per component of a coefficient vector, e.g.
+  `param_eta_lam_0`);
 - `DIR/summary.json`: per fault and magnitude the detection probability, mean and 90th
   percentile delay, TDR, FAR, isolation accuracy; per fault the minimum detectable fault
   (docs/scoring.md) and the ROC and its AUC; the confusion matrix; `n_scenarios`, `n_failed`,
@@ -72,6 +73,8 @@ delay_mode = "lag"      # or "none": the plant's transport delays
 sensor_lag_s = { temperature = 1.0 }  # first-order lags [s] in [0, 10] of the
                         # sensors speed, pressure, temperature, afr (default 0: none)
 sensor_resolution = { speed = 1.0 }   # quantisation steps [rpm, bar, K, -] (default 0)
+plant = "nominal"       # or plant variants, mvem_jax.PLANT_PRESETS combined with commas
+                        # ("mismatched", "fuel_film_map,slow_ego", ...; mvem_jax.make_plant)
 
 [adapt]                 # optional: the detector adapts online on each engine
                         # (`fdi.diagnose_adaptive`; absent: the fixed detector)
@@ -93,9 +96,13 @@ the engines are drawn once, when the grid is built, and travel with it (chunks,
 `--resume`, every process). The plant runs `pressure_form`, `delay_mode` and the sensor
 lags and quantisation (`mvem_jax.ModelOptions`, `mvem_jax.SensorOptions`); the
 detector keeps the nominal model it was trained on and the ECU the nominal engine's
-calibration. Unknown keys, parameter or sensor names are an error with a did-you-mean;
-a std must be finite and >= 0. Adding a `[[fault]]` entry renumbers the scenarios
-after it and so redraws their engines.
+calibration. `plant` runs every scenario on those plant variants (the kernel passes the
+`mvem_jax.Plant` to the rollout; `"nominal"` is the model's code, bit for bit); a
+preset's dispersion (`"dispersion"`, part of `"mismatched"`) is the fleet's, drawn as
+the `dispersion` key is, and may not be combined with that key; the `"adiabatic"` preset
+refuses an explicit `pressure_form = "isothermal"`. Unknown keys, parameter, sensor or
+preset names are an error with a did-you-mean; a std must be finite and >= 0. Adding a
+`[[fault]]` entry renumbers the scenarios after it and so redraws their engines.
 
 Outputs stream to disk: each finished chunk is committed at once to
 `DIR/chunks/chunk-<i>.npz` (with `DIR/chunks/manifest.json`; `fdi.sweep.ChunkStore`),

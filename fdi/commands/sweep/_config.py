@@ -169,7 +169,8 @@ def resolve(cfg: SweepConfig, detector_meta: dict) -> SweepSpec:
                     f"scored run, samples {warmup}..{cfg.samples - 1} (warm-up {warmup} "
                     f"samples, dt {cfg.dt} s)")
     engine = {} if cfg.engine is None else {"options": cfg.engine.options,
-                                            "sensors": cfg.engine.sensors}
+                                            "sensors": cfg.engine.sensors,
+                                            "plant": cfg.engine.plant}
     return SweepSpec(n_samples=cfg.samples, dt=cfg.dt, warmup=warmup, grace=grace,
                      seed=cfg.seed, noise=cfg.noise,
                      staircase=cfg.schedules[0].kind == "staircase", **engine)

@@ -104,7 +104,8 @@ def _grid(cfg: SweepConfig, spec):
     except ValueError as e:
         if cfg.engine is None:
             raise
-        raise EngineConfigError(f"[engine].dispersion: {e}") from None
+        key = "dispersion" if cfg.engine.dispersion else "plant"
+        raise EngineConfigError(f"[engine].{key}: {e}") from None
 
 
 def run(config_path, out_dir, *, num_processes: int = 1, process_id: int = 0,

@@ -56,7 +56,7 @@ TOP_KEYS = ("samples", "dt", "seeds", "noise", "chunk", "seed", "warmup_samples"
             "adapt")
 ADAPT_KEYS = ("forgetting", "hold_off_samples", "learn_samples", "p0", "features")
 ENGINE_KEYS = ("dispersion", "distribution", "pressure_form", "delay_mode", "sensor_lag_s",
-               "sensor_resolution")
+               "sensor_resolution", "plant")
 SENSOR_MAX = {"sensor_lag_s": 10.0}  # s: a sensor slower than this is no sensor
 DTYPES = ("float64", "float32")
 DETECTOR_KEYS = ("train", "model", "quick", "seed")
@@ -185,11 +185,44 @@ def adapt_table(t, samples: int, warmup: int | None, where: str = "[adapt]") -> 
     return fdi.Adaptation(lam, hold, learn, p0, features)
 
 
+def _plant(t: dict, where: str) -> tuple[str, ...]:
+    """`plant`: preset names of `mvem_jax.PLANT_PRESETS`, comma-separated (default
+    "nominal"), each checked with a did-you-mean."""
+    v = t.get("plant", "nominal")
+    allowed = ", ".join(mj.PLANT_NAMES)
+    if not isinstance(v, str):
+        raise EngineConfigError(f"{where}.plant must be a string of preset names, e.g. "
+                                f"\"mismatched\" or \"mismatched,adiabatic\", got {v!r} "
+                                f"(allowed: {allowed})")
+    names = tuple(n.strip() for n in v.split(","))
+    for name in names:
+        if name not in mj.PLANT_NAMES:
+            raise EngineConfigError(f"{where}.plant: unknown preset {name!r}"
+                                    f"{hint(name, mj.PLANT_NAMES)} (allowed: {allowed})")
+    return names
+
+
+def _check_plant(t: dict, names: tuple[str, ...], where: str) -> None:
+    """A plant that disperses the engines takes no `dispersion`; the adiabatic preset no
+    explicit isothermal manifold."""
+    plant = ",".join(names)
+    if mj.make_plant(names).dispersion and t.get("dispersion"):
+        raise EngineConfigError(
+            f"{where}: plant = {plant!r} disperses the engines itself (preset "
+            "'dispersion'), and dispersion is given too: give one of them (drop "
+            "dispersion, or name the plant's other presets with your dispersion)")
+    if "adiabatic" in names and t.get("pressure_form") == "isothermal":
+        raise EngineConfigError(f"{where}: plant = {plant!r} runs the adiabatic manifold, "
+                                "but pressure_form = \"isothermal\"; drop one of them")
+
+
 def engine_table(t, where: str = "[engine]"):
     """The checked `[engine]` table as an `EngineSpec`."""
     if not isinstance(t, dict):
         raise EngineConfigError(f"{where} must be a table")
     check_keys(t, ENGINE_KEYS, where)
+    plant = _plant(t, where)
+    _check_plant(t, plant, where)
     disp = t.get("dispersion", {})
     if not isinstance(disp, dict):
         raise EngineConfigError(f"{where}.dispersion must be a table {{name = relative std}}, "
@@ -213,7 +246,7 @@ def engine_table(t, where: str = "[engine]"):
         pressure_form=_choice(t, "pressure_form", mj.PRESSURE_FORMS, "isothermal", where),
         delay_mode=_choice(t, "delay_mode", mj.DELAY_MODES, "lag", where),
         sensor_lag_s=_sensor_table(t, "sensor_lag_s", where),
-        sensor_resolution=_sensor_table(t, "sensor_resolution", where))
+        sensor_resolution=_sensor_table(t, "sensor_resolution", where), plant=plant)
 
 
 def _schedule(t: dict, where: str) -> ScheduleAxis:
