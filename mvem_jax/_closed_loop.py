@@ -9,9 +9,10 @@ fuel_k = max(FF(α_k) + excitation_k + PID_k, 0), and holds it with α_k over
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 
-from ._checkpoint import CHECKPOINT_AUTO, checkpoint_block, checkpointed_scan
+from ._checkpoint import CHECKPOINT_AUTO, checkpoint_block, checkpointed_scan, linearised_scan
 from ._checks import check_dt, check_noise_key, check_throttle, check_trace, is_traced
 from ._faults import FaultSet, check_faults, no_faults
 from ._feedforward import FeedForwardTable, calibrate_feedforward
@@ -92,11 +93,17 @@ def simulate_closed_loop(
     - `sensors`: `SensorOptions`, the plant's sensor lags and quantisation (fields (4,)),
       or `None` (ideal sensors, the default). The ECU's PID and `y_meas` see the
       lagged, quantised readings; `y_true` stays the plant's outputs.
-    - `checkpoint_every`: reverse mode (`jax.grad`) stores the loop's carry every this
-      many samples and re-runs one block at a time on the way back
-      (`mvem_jax.checkpointed_scan`): an int >= 1, `"sqrt"` (default: ceil(√N), memory
-      O(√N) instead of O(N)) or `None` (a plain scan: every sample's intermediates
-      kept). Values, forward mode and `vmap` do not depend on it.
+    - `checkpoint_every`: how derivatives go through the loop. An int >= 1 or `"sqrt"`
+      (default: ceil(√N)): the loop is a `linearised_scan` (`mvem_jax._checkpoint`):
+      each sample's Jacobian with respect to the loop's carry and its derivative along
+      the parameters are evaluated vectorised over this many samples at a time, and
+      only a small linear recurrence runs sample by sample (reverse mode stores the
+      carry and its Jacobians per sample and one block's intermediates, recomputed).
+      The accurate (adaptive) integrator, which has no forward mode, is instead
+      checkpointed in blocks of this many samples (`mvem_jax.checkpointed_scan`).
+      `None`: a plain `lax.scan` differentiated as it stands (every sample's
+      intermediates kept; a reverse pass several times slower). Values do not depend
+      on it; derivatives only to rounding.
     - `plant`: a `Plant` (`make_plant`), the engine's departures from the model (a
       fuel-film map, the adiabatic manifold, a slower EGO sensor, coloured noise,
       drift), or `None` (the model itself; `make_plant("nominal")` is the same, bit for
@@ -223,8 +230,13 @@ def _closed_loop(params, controller, throttle, offset, dt, t0, faults, start, y0
         return (y_next, inputs, pid_next, ok & ok_k, lag), rec
 
     carry0 = (y0, u0, pid_init(throttle.dtype), ok0, lag0)
-    (_, _, _, ok, _), rec = checkpointed_scan(body, carry0, (times, jnp.arange(n), throttle,
-                                                             offset), every)
+    xs = (times, jnp.arange(n), throttle, offset)
+    if every is None:
+        (_, _, _, ok, _), rec = jax.lax.scan(body, carry0, xs)
+    elif integrator.method in FIXED_STEP_METHODS:
+        (_, _, _, ok, _), rec = linearised_scan(body, carry0, xs, every)
+    else:  # the adaptive solve has no forward mode (its adjoint is a custom_vjp)
+        (_, _, _, ok, _), rec = checkpointed_scan(body, carry0, xs, every)
     t, a, u, y_meas, y_true, afr_inst, active, label, states, terms = rec
     ok = ok & all_finite((y_meas, y_true, u))
     return Trajectory(t, a, u, y_meas, y_true, afr_inst, active, label, states, terms, ok)

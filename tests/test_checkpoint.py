@@ -1,5 +1,5 @@
-"""Checkpointed reverse mode through the closed loop and the RBF free run: the same
-gradient as the plain scan, and central finite differences (float64)."""
+"""Checkpointed and linearised reverse mode through the closed loop and the RBF free run:
+the same gradient as the plain scan, and central finite differences (float64)."""
 
 import equinox as eqx
 import jax
@@ -10,6 +10,7 @@ from jax.flatten_util import ravel_pytree
 
 import fdi
 import mvem_jax as mj
+from mvem_jax._checkpoint import linearised_scan
 
 N_SHORT = 40
 
@@ -58,7 +59,47 @@ def test_checkpointed_scan_matches_scan_values_and_gradient():
         mj.checkpointed_scan(body, 0.3, xs, "log")
 
 
-@pytest.mark.slow  # two reverse-mode compiles of the closed loop: ~1 min idle
+def _toy_loop(w, a, xs, every):
+    """A nonlinear recurrence with a bool in the carry and an int among the outputs."""
+    def body(c, x):
+        p, q, flag = c
+        p2 = jnp.sin(p) * 0.9 + x * q * w + 0.1
+        q2 = jnp.cos(q) * 0.5 + p * w
+        return (p2, q2, flag | (p2 > 0.5)), (p2 ** 2, jnp.int32(1), jnp.stack([q2 * x, p2]))
+
+    c0 = (a, jnp.asarray(0.2), jnp.array(False))
+    if every is None:
+        (p, q, flag), ys = jax.lax.scan(body, c0, xs)
+    else:
+        (p, q, flag), ys = linearised_scan(body, c0, xs, every)
+    return p + q + ys[0].sum() + (ys[2] ** 2).sum() + ys[1].sum() + flag
+
+
+def test_linearised_scan_matches_scan_values_and_derivatives():
+    """Values bit for bit; grad, jacfwd, vmap of grad and the Hessian against the plain
+    scan, block lengths that do and do not divide the length."""
+    xs = jnp.linspace(0.0, 1.0, 23)
+    run = lambda every, w, a: _toy_loop(w, a, xs, every)
+    g_ref = jax.grad(lambda w, a: run(None, w, a), argnums=(0, 1))(0.7, 0.3)
+    j_ref = jax.jacfwd(lambda w, a: run(None, w, a), argnums=(0, 1))(0.7, 0.3)
+    for every in (1, 4, 5, 23, 100):
+        assert float(run(every, 0.7, 0.3)) == float(run(None, 0.7, 0.3))
+        g = jax.grad(lambda w, a: run(every, w, a), argnums=(0, 1))(0.7, 0.3)
+        j = jax.jacfwd(lambda w, a: run(every, w, a), argnums=(0, 1))(0.7, 0.3)
+        for x, r in zip(g + j, g_ref + j_ref):
+            assert float(x) == pytest.approx(float(r), rel=1e-13)
+    ws = jnp.array([0.5, 0.7])
+    np.testing.assert_allclose(
+        jax.jit(jax.vmap(jax.grad(lambda w: run(5, w, 0.3))))(ws),
+        jax.vmap(jax.grad(lambda w: run(None, w, 0.3)))(ws), rtol=1e-13)
+    assert float(jax.hessian(lambda w: run(5, w, 0.3))(0.7)) == pytest.approx(
+        float(jax.hessian(lambda w: run(None, w, 0.3))(0.7)), rel=1e-12)
+    # a wrong derivative would not pass: central differences
+    fd = (run(None, 0.7 + 1e-6, 0.3) - run(None, 0.7 - 1e-6, 0.3)) / 2e-6
+    assert float(g[0]) == pytest.approx(float(fd), rel=1e-7)
+
+
+@pytest.mark.slow  # three derivative compiles of the closed loop: ~1-2 min idle
 def test_closed_loop_gradient_all_params_checkpointed_equals_plain_and_fd():
     loss_ck, theta = _closed_loop_loss(N_SHORT, "sqrt")
     loss_plain, _ = _closed_loop_loss(N_SHORT, None)
@@ -76,6 +117,15 @@ def test_closed_loop_gradient_all_params_checkpointed_equals_plain_and_fd():
         v = jnp.asarray(rng.standard_normal(theta.shape)) * scale
         fd = _directional_fd(f, theta, v)
         assert float(g_ck @ v) == pytest.approx(float(fd), rel=1e-6)
+    # single parameters: the three with the largest relative effect on the loss
+    for i in np.argsort(-np.abs(np.asarray(g_plain * theta)))[:3]:
+        e = jnp.zeros_like(theta).at[i].set(theta[i])
+        assert float(g_ck[i] * theta[i]) == pytest.approx(float(_directional_fd(f, theta, e)),
+                                                          rel=1e-6)
+    # forward mode through the default (linearised) loop
+    v = jnp.asarray(rng.standard_normal(theta.shape)) * scale
+    _, jv = jax.jit(lambda t, v: jax.jvp(loss_ck, (t,), (v,)))(theta, v)
+    assert float(jv) == pytest.approx(float(g_plain @ v), rel=1e-10)
 
 
 def _rbf_problem(n):
