@@ -198,8 +198,9 @@ def grad_epoch(repeats, seed, jax_run, mvem=True) -> dict:
     """Reverse-mode gradients through 2070-sample rollouts against one forward rollout,
     measured in the same run, on the first scenario of `jax_run` (from `baselines`):
     the closed-loop MVEM (d mean((AFR - 14.7)^2) / d every `EngineParams` field, through
-    `simulate_closed_loop` with its default checkpointing; skipped with `mvem=False`:
-    its gradient compiles in about a minute) and the free run of the 15-unit RBF model
+    `simulate_closed_loop` with its default `checkpoint_every`, the linearised scan, beside
+    the plain scan's gradient and forward mode; skipped with `mvem=False`: its gradient
+    compiles in about a minute) and the free run of the 15-unit RBF model
     (`fdi.simulation_loss`, d / d every RBF parameter)."""
     jax = _jax_setup()
     import equinox as eqx
@@ -230,8 +231,9 @@ def grad_epoch(repeats, seed, jax_run, mvem=True) -> dict:
         out["mvem_closed_loop"] = {
             **_ratio_section(
                 "d mean((AFR - 14.7)^2) / d EngineParams (every field, raveled) through "
-                "mj.simulate_closed_loop (default integrator, checkpoint_every='sqrt'), "
-                "one scenario", loss, flat, repeats,
+                "mj.simulate_closed_loop (default integrator, checkpoint_every='sqrt': the "
+                "linearised scan, per-sample Jacobians vmapped over blocks of ceil(sqrt(N)) "
+                "samples), one scenario", loss, flat, repeats,
                 extra=(("reverse_uncheckpointed", jax.grad(closed_loop(None))),
                        ("forward_mode_all_params", jax.jacfwd(loss)))),
             "samples": n_samples}
