@@ -15,6 +15,7 @@ import subprocess
 import sys
 import threading
 import time
+import tomllib
 from pathlib import Path
 
 import jax
@@ -69,6 +70,37 @@ onsets_s = [12.0]
 duration_s = 5.0
 """
 N_SCENARIOS = (2 + 1 + 2) * 2  # 10: three chunks of 4, the last one padded
+
+
+# The top of the configs the parse-only tests build on (no detector is loaded).
+PARSE_HEAD = """
+samples = 300
+dt = 0.1
+seeds = 3
+chunk = 4
+seed = 7
+warmup_samples = 30
+grace_samples = 20
+
+[detector]
+model = "unused"
+
+[schedule]
+kind = "prbs"
+
+[[fault]]
+name = "air_leak"
+magnitudes = [0.0, 0.5]
+onsets_s = [10.0]
+duration_s = 5.0
+"""
+
+
+def parse(text: str):
+    """A sweep config from TOML text, checked without loading its detector."""
+    from fdi.commands import sweep
+
+    return sweep.parse_config(tomllib.loads(text), check_model=False)
 
 
 def config_text(det_dir) -> str:

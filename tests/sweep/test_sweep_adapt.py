@@ -4,42 +4,19 @@
 the same sweep without the table, and with a live adaptation against `diagnose_adaptive`
 re-run on one scenario."""
 
-import tomllib
 
 import jax
 import numpy as np
 import pytest
-from _harness import config_text, rows
+from _harness import PARSE_HEAD, config_text, rows
+from _harness import parse as _parse
 
 import fdi
 import mvem_jax as mj
 from fdi import sweep as fsweep
 from fdi.commands import sweep
 
-HEAD = """
-samples = 300
-dt = 0.1
-seeds = 2
-chunk = 4
-seed = 7
-grace_samples = 20
-
-[detector]
-model = "unused"
-
-[schedule]
-kind = "prbs"
-
-[[fault]]
-name = "air_leak"
-magnitudes = [0.0, 0.5]
-onsets_s = [10.0]
-duration_s = 5.0
-"""
-
-
-def _parse(text):
-    return sweep.parse_config(tomllib.loads(text), check_model=False)
+HEAD = PARSE_HEAD.replace("seeds = 3", "seeds = 2").replace("warmup_samples = 30\n", "")
 
 
 def _settings(a: fdi.Adaptation) -> tuple:

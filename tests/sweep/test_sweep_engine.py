@@ -11,13 +11,13 @@ are slow-marked.
 import dataclasses
 import json
 import math
-import tomllib
 from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
-from _harness import config_text, rows, spawn_processes, stop
+from _harness import PARSE_HEAD, config_text, rows, spawn_processes, stop
+from _harness import parse as _parse
 
 import fdi
 import mvem_jax as mj
@@ -35,27 +35,7 @@ from fdi.sweep import (
     sensor_options,
 )
 
-HEAD = """
-samples = 300
-dt = 0.1
-seeds = 3
-chunk = 4
-seed = 7
-warmup_samples = 30
-grace_samples = 20
-
-[detector]
-model = "unused"
-
-[schedule]
-kind = "prbs"
-
-[[fault]]
-name = "air_leak"
-magnitudes = [0.0, 0.5]
-onsets_s = [10.0]
-duration_s = 5.0
-"""
+HEAD = PARSE_HEAD
 ENGINE = """
 [engine]
 dispersion = { V_i = 0.03, I_ac = 0.05, eta_lam = 0.02 }
@@ -66,10 +46,6 @@ pressure_form = "adiabatic"
 SENSORS = """sensor_lag_s = { temperature = 1.0, afr = 0.1 }
 sensor_resolution = { speed = 1.0 }
 """
-
-
-def _parse(text: str):
-    return sweep.parse_config(tomllib.loads(text), check_model=False)
 
 
 def _spec(cfg):

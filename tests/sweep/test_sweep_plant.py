@@ -8,12 +8,12 @@ The default tests run no sweep; the ones that compile the sweep kernel are slow-
 
 import dataclasses
 import json
-import tomllib
 
 import jax
 import numpy as np
 import pytest
-from _harness import DT, GRACE, WARMUP, N, config_text, num, rows
+from _harness import DT, GRACE, PARSE_HEAD, WARMUP, N, config_text, num, rows
+from _harness import parse as _parse
 
 import fdi
 import mvem_jax as mj
@@ -23,32 +23,8 @@ from fdi.commands import sweep
 from fdi.commands.sweep import _run
 from fdi.sweep import ChunkStore, EngineSpec, ResumeMismatchError
 
-HEAD = """
-samples = 300
-dt = 0.1
-seeds = 3
-chunk = 4
-seed = 7
-warmup_samples = 30
-grace_samples = 20
-
-[detector]
-model = "unused"
-
-[schedule]
-kind = "prbs"
-
-[[fault]]
-name = "air_leak"
-magnitudes = [0.0, 0.5]
-onsets_s = [10.0]
-duration_s = 5.0
-"""
+HEAD = PARSE_HEAD
 MISMATCHED = dict(mj.make_plant("mismatched").dispersion)
-
-
-def _parse(text: str):
-    return sweep.parse_config(tomllib.loads(text), check_model=False)
 
 
 def _engine(lines: str):
