@@ -187,19 +187,17 @@ def adapt_table(t, samples: int, warmup: int | None, where: str = "[adapt]") -> 
 
 def _plant(t: dict, where: str) -> tuple[str, ...]:
     """`plant`: preset names of `mvem_jax.PLANT_PRESETS`, comma-separated (default
-    "nominal"), each checked with a did-you-mean."""
+    "nominal"), checked by `mvem_jax.make_plant` (its error has the did-you-mean)."""
     v = t.get("plant", "nominal")
-    allowed = ", ".join(mj.PLANT_NAMES)
     if not isinstance(v, str):
         raise EngineConfigError(f"{where}.plant must be a string of preset names, e.g. "
                                 f"\"mismatched\" or \"mismatched,adiabatic\", got {v!r} "
-                                f"(allowed: {allowed})")
-    names = tuple(n.strip() for n in v.split(","))
-    for name in names:
-        if name not in mj.PLANT_NAMES:
-            raise EngineConfigError(f"{where}.plant: unknown preset {name!r}"
-                                    f"{hint(name, mj.PLANT_NAMES)} (allowed: {allowed})")
-    return names
+                                f"(allowed: {', '.join(mj.PLANT_NAMES)})")
+    try:
+        mj.make_plant(v)
+    except ValueError as e:  # "plant: unknown preset 'x'; did you mean ...? (allowed: ...)"
+        raise EngineConfigError(f"{where}.{e}") from None
+    return tuple(n.strip() for n in v.split(","))
 
 
 def _check_plant(t: dict, names: tuple[str, ...], where: str) -> None:
