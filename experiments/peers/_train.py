@@ -55,4 +55,6 @@ def train(quick: bool, seed: int, n_test: int) -> Trained:
         selection={"n_candidates": len(info["candidates"]),
                    "candidates": info["candidates"], "chosen": {
                        "spec": info["spec"], "width_scale": info["width_scale"]},
-                   "seeds": list(info["selection_seeds"]), "test_seed": info["test_seed"]})
+                   "seeds": list(info["selection_seeds"]),
+                   # the peers are scored on the first of the model's Table 5 test seeds
+                   "test_seed": info["test_seeds"][0]})
