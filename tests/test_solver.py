@@ -200,13 +200,20 @@ def test_default_integrator_meets_the_contract_on_stiff_cases(stiff_reference, d
     assert out.y_meas.dtype == dtype and np.all(np.asarray(out.ok))
     worst = _worst(out, acc)
     assert max(worst.values()) < 1e-3, worst
-    # and the batched kernel takes the same steps (its own float32 clock: to 1e-5)
+    # and the batched kernel takes the same steps: the same numbers to rounding, measured
+    # against each output's largest magnitude in the run. Not elementwise: in the held
+    # 20->15 degree case (fault on) the AFR passes through zero (0.077 at sample 26), where a
+    # relative error is rounding divided by ~0; the difference there has the same size in
+    # ulps in float64 (910 eps relative, 2e-13) as in float32 (690 eps), so it is rounding
+    # and no difference in the computation. Against the output's magnitude the two paths
+    # agree to ~60 eps (temperature) in both precisions.
     batch = mj.simulate_closed_loop_batch(_cast(P, dtype), _cast(CTRL, dtype),
                                           th.astype(dtype), fuel_offset_kg_s=off.astype(dtype),
                                           faults=_cast(faults, dtype))
-    np.testing.assert_allclose(np.asarray(batch.y_meas, np.float64),
-                               np.asarray(out.y_meas, np.float64),
-                               rtol=1e-11 if dtype == jnp.float64 else 2e-5)
+    ref = np.asarray(out.y_meas, np.float64)
+    scale = np.max(np.abs(ref), axis=(0, 1))  # per output
+    np.testing.assert_allclose(np.asarray(batch.y_meas, np.float64) / scale, ref / scale,
+                               rtol=0, atol=1e-12 if dtype == jnp.float64 else 2e-5)
 
 
 @pytest.mark.slow
