@@ -27,8 +27,14 @@ class Config:
     specs: tuple[str, ...] = SPECS
     grad_specs: tuple[str, ...] = SPECS  # lag readings that also get gradient training
     hidden_sweep: tuple[int, ...] = (5, 10, 15, 30, 50, 100)
-    sweep_grad: bool = True  # gradient training at every sweep point too
-    grad_steps: int = 1000
+    sweep_grad: bool = True  # the LM free-run fit at every sweep point too
+    # Levenberg-Marquardt free-run fit (fdi.fit_free_run), the `grad*` rows: the main
+    # pipeline's schedule (fdi TrainConfig: one free run over the record, 80 iterations,
+    # Charbonnier loss with eps = 1e-3, i.e. ~ the MAE Table 5 scores)
+    lm_horizons: tuple[int | None, ...] = (None,)
+    lm_iterations: tuple[int, ...] = (80,)
+    lm_l1_scale: float | None = 1e-3
+    grad_steps: int = 1000  # Adam, the `adam*` rows
     grad_lr: float = 3e-4  # Adam peak learning rate
     grad_warmup: int = 100  # linear warm-up steps (Adam's first steps otherwise jolt the model)
     grad_clip: float = 1.0  # global-norm gradient clipping

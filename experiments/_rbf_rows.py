@@ -1,7 +1,8 @@
 """The RBF-model study's Table 5 rows (`experiments.rbf_model`): the `Table` that records
 each model's scores, and the variants it holds, per lag reading (RLS as published, mu = 1,
-tuned width, linear tail, gradient training, multiple shooting, noisy training) and the
-generalised-RBF row (input lags 1-2, trainable metric)."""
+tuned width, linear tail, Levenberg–Marquardt free-run fit, Adam on truncated windows,
+multiple shooting, noisy training) and the generalised-RBF row (input lags 1-2, trainable
+metric)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import numpy as np
 
 from experiments._rbf_config import OUTPUTS, Config
 from experiments._rbf_scores import errors, named, score
-from experiments._rbf_train import fit_tuned, grad_ms, grad_train
+from experiments._rbf_train import fit_tuned, grad_ms, grad_train, lm_train
 
 
 @dataclasses.dataclass
@@ -101,9 +102,14 @@ def lag_reading_rows(table: Table, key) -> None:
                        width_scale=ws, linear=linear)
             r["width_scores_validation"] = scores
             if spec in cfg.grad_specs:
-                g, info = grad_train(m, data, cfg)
+                g, info = lm_train(m, data, cfg)
                 table.grad_info[f"{spec}/grad{suffix}"] = info
-                record(f"{spec}/grad{suffix}", g, spec=spec, method="grad_truncated", mu=None,
+                record(f"{spec}/grad{suffix}", g, spec=spec, method="gradient_free_run",
+                       mu=None, width_scale=ws, linear=linear, info=info,
+                       start=f"{spec}/rls_tuned{suffix}")
+                g, info = grad_train(m, data, cfg)
+                table.grad_info[f"{spec}/adam{suffix}"] = info
+                record(f"{spec}/adam{suffix}", g, spec=spec, method="grad_truncated", mu=None,
                        width_scale=ws, linear=linear, info=info,
                        start=f"{spec}/rls_tuned{suffix}")
         if spec == cfg.specs[0]:
@@ -119,8 +125,8 @@ def lag_reading_rows(table: Table, key) -> None:
                 m, ws, _ = fit_tuned(data, h, spec, key, cfg, linear=linear, train="train_noisy")
                 record(f"{spec}/noisy/rls_tuned{suffix}", m, spec=spec, method="rls", mu=1.0,
                        width_scale=ws, linear=linear, train="train_noisy")
-                g, info = grad_train(m, data, cfg, train="train_noisy")
-                record(f"{spec}/noisy/grad{suffix}", g, spec=spec, method="grad_truncated",
+                g, info = lm_train(m, data, cfg, train="train_noisy")
+                record(f"{spec}/noisy/grad{suffix}", g, spec=spec, method="gradient_free_run",
                        mu=None, width_scale=ws, linear=linear, train="train_noisy", info=info,
                        start=f"{spec}/noisy/rls_tuned{suffix}")
 

@@ -1,14 +1,14 @@
 """The RBF-model study's sweep over hidden units (`experiments.rbf_model`): test-seed
 free-run MAE of the first lag reading's RLS rows (tuned width, with and without the linear
-tail, noise-free and noisy training) and, if `cfg.sweep_grad`, their gradient-trained
-version, at every `cfg.hidden_sweep` point; the Table 5 models are reused at
-`cfg.hidden`."""
+tail, noise-free and noisy training) and, if `cfg.sweep_grad`, the pure RBF row's
+Levenberg–Marquardt free-run fit (`grad`, `fdi.fit_free_run`), at every
+`cfg.hidden_sweep` point; the Table 5 models are reused at `cfg.hidden`."""
 
 from __future__ import annotations
 
 from experiments._rbf_rows import Table
 from experiments._rbf_scores import errors, named
-from experiments._rbf_train import fit_tuned, grad_train
+from experiments._rbf_train import fit_tuned, lm_train
 
 
 def hidden_sweep(table: Table, key) -> tuple[dict, list[str]]:
@@ -50,7 +50,7 @@ def hidden_sweep(table: Table, key) -> tuple[dict, list[str]]:
             if cfg.sweep_grad and label == "rls_tuned":
                 name_g = f"{spec0}/grad"
                 g = table.models[name_g] if h == cfg.hidden and name_g in table.models else \
-                    grad_train(m, data, cfg)[0]
+                    lm_train(m, data, cfg)[0]
                 line += " |" + add("grad", g) + " |"
         table.say(line)
     return sweep, labels

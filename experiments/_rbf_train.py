@@ -1,6 +1,8 @@
 """The RBF-model study's trainers (`experiments.rbf_model`): RLS with the width factor
-picked on validation, Adam through the truncated-window free-run loss with early stopping
-on validation, and the library's multiple-shooting trainer."""
+picked on validation, the library's Levenberg–Marquardt free-run fit (`fdi.fit_free_run`,
+the main pipeline's "gradient_free_run" training) with the iterate kept on validation,
+Adam through the truncated-window free-run loss with early stopping on validation, and
+the library's multiple-shooting trainer."""
 
 from __future__ import annotations
 
@@ -25,6 +27,34 @@ def fit_tuned(data, hidden, spec, key, cfg, *, linear, mu=1.0, train="train"):
         if best is None or s < best[0]:
             best = (s, ws, m)
     return best[2], float(best[1]), scores
+
+
+def lm_train(model, data, cfg, *, train="train"):
+    """`fdi.fit_free_run` from `model` (Levenberg–Marquardt on the free-run residuals over
+    the whole record, as the main pipeline's "gradient_free_run"; every network array
+    trained, one width per unit), the iterate with the lowest validation free-run score
+    kept (the start included). Returns (model, info)."""
+    import jax
+
+    import fdi
+
+    u, y = data[train]
+    t = time.perf_counter()
+    fitted, rec = fdi.fit_free_run(model, u, y, validation=data["val"],
+                                   horizons=cfg.lm_horizons, iterations=cfg.lm_iterations,
+                                   l1_scale=cfg.lm_l1_scale)
+    jax.block_until_ready(fitted)
+    wall_s = time.perf_counter() - t
+    val = np.asarray(rec.validation)
+    info = {"loss": "free_run_lm", "method": "Levenberg-Marquardt on the free-run residuals "
+            "(fdi.fit_free_run)", "horizons": list(cfg.lm_horizons),
+            "iterations": list(cfg.lm_iterations), "l1_scale": cfg.lm_l1_scale,
+            "best_step": int(rec.best_iteration),
+            "start_validation": float(rec.start_validation),
+            "val_curve": [(i + 1, float(v) if np.isfinite(v) else None)
+                          for i, v in enumerate(val)],
+            "wall_s_incl_compile": wall_s, "history": np.asarray(rec.loss)}
+    return fitted, info
 
 
 def grad_train(model, data, cfg, *, train="train", output_weights=None):

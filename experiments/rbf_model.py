@@ -26,27 +26,37 @@ centres and one shared p-nearest width:
 - `rls_mu1`: mu = 1 (plain least squares), width factor 1;
 - `rls_tuned`: mu = 1, width factor picked on validation;
 - `rls_tuned_linear`: the same with a linear tail y = W phi + A x + b (not in the paper);
-- `grad_*`: Optax Adam (warm-up + cosine schedule, global-norm clipping) on the
-  truncated-window simulation loss (`fdi.simulation_loss`, windows of 50 samples started
-  from the measured outputs), initialised from the RLS solution, every network array
-  trained (centres, widths, W, b and A), the step kept by validation free-run MAE;
+- `grad`, `grad_linear`: the library's Levenberg–Marquardt fit on the free-run residuals
+  (`fdi.fit_free_run`; what the main pipeline trains, recorded there as
+  "gradient_free_run"): one free run over the training record per iteration,
+  `lm_iterations` iterations, the Charbonnier loss (`lm_l1_scale`, ~ the MAE scored
+  here), one width per unit, every network array trained (centres, widths, W, b and A),
+  started from the `rls_tuned(_linear)` solution; the iterate with the lowest
+  validation free-run score is kept (the start included);
+- `adam`, `adam_linear`: Optax Adam (warm-up + cosine schedule, global-norm clipping) on
+  the truncated-window simulation loss (`fdi.simulation_loss`, windows of 50 samples
+  started from the measured outputs), from the same RLS start, every network array
+  trained, the step kept by validation free-run MAE (`grad_steps` steps: 1000, 200 in
+  quick mode, where it gains little on its start);
 - `grad_ms`: the library's `fdi.train_narx_grad` with multiple shooting (no early stop).
 
-One more row outside the two readings (`metric_row`), the most accurate one at 15 units
-(full run, seed 0: scaled free-run MAE speed 0.0021, pressure 0.0032, temperature 0.0032,
-AFR 0.0062; three of the four Table 5 numbers beaten, temperature not: the paper's is
-0.0027): `i12_o12/grad_metric_linear`, lags u(k-1), u(k-2), y(k-1),
+One more row outside the two readings (`metric_row`), the most accurate of the Adam rows at
+15 units (full run, seed 0: scaled free-run MAE speed 0.0021, pressure 0.0032, temperature
+0.0032, AFR 0.0062; three of the four Table 5 numbers beaten, temperature not: the paper's
+is 0.0027; in quick mode the LM-fitted `paper_text/grad_linear` row is below its quick
+numbers on all four outputs): `i12_o12/grad_metric_linear`, lags u(k-1), u(k-2), y(k-1),
 y(k-2) (12 regressors; input lag 2 lets the net see a throttle step, which the manifold
 temperature answers with a spike), a linear tail and a trainable (d, d) distance metric
 P, phi_i = exp(-|P (x - c_i)|^2 / sigma^2) (`RBFNetwork.metric`, P = I at the start;
-not in the paper), trained as the `grad_*` rows from its RLS start
+not in the paper), trained as the `adam*` rows from its RLS start
 (`i12_o12/rls_tuned_linear`) but longer (`metric_steps` at `metric_lr`) with the
 temperature error weighted x2 in the loss (`metric_weights`).
 
 Modules: `_rbf_config` (constants, `Config`), `_rbf_data` (the closed-loop data sets),
 `_rbf_scores` (errors, selection score, fault response), `_rbf_train` (RLS with a tuned
-width, gradient trainers), `_rbf_rows` (the Table 5 rows), `_rbf_sweep` (hidden units),
-`_rbf_timing` (RLS cost), `_rbf_figures`; this module runs them and writes the files.
+width, the LM free-run fit, gradient trainers), `_rbf_rows` (the Table 5 rows),
+`_rbf_sweep` (hidden units), `_rbf_timing` (RLS cost), `_rbf_figures`; this module runs
+them and writes the files.
 
 Run: `python -m experiments.rbf_model [--quick] [--out DIR]`.
 """
@@ -154,14 +164,19 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/rbf_model",
     rls_t = rls_timing(data, cfg, key, full=not quick)
     timings["rls_timing_s"] = time.perf_counter() - t
     g_name = f"{spec0}/grad"
-    grad_step = {"truncated": {k: grad_info[g_name][k] for k in
+    grad_step = {"truncated": {k: grad_info[f"{spec0}/adam"][k] for k in
                                ("step_s", "compile_and_first_step_s", "window")},
                  "multiple_shooting": {k: grad_info[f"{spec0}/grad_ms"][k] for k in
                                        ("step_s", "compile_and_first_step_s", "window")},
+                 "free_run_lm": {"wall_s_incl_compile":
+                                 grad_info[g_name]["wall_s_incl_compile"],
+                                 "iterations": sum(cfg.lm_iterations)},
                  "hidden": cfg.hidden, "samples": cfg.n_samples,
                  "note": "truncated: one jitted Adam step of fdi.simulation_loss (every window "
                          "of the 2070-sample record), steady state; multiple_shooting: "
-                         "fdi.train_narx_grad wall time per step incl. its Python loop"}
+                         "fdi.train_narx_grad wall time per step incl. its Python loop; "
+                         "free_run_lm: one whole fdi.fit_free_run call (the grad row), "
+                         "compilation included"}
     say(f"RLS {rls_t['hidden']} units x {rls_t['samples']} samples after compilation: "
         f"{rls_t['symmetric']['median_s'] * 1e3:.1f} ms (symmetric), "
         f"{rls_t['square_root']['median_s'] * 1e3:.1f} ms (square root); one gradient step "
@@ -224,8 +239,9 @@ def main(*, quick: bool = False, seed: int = 0, out_dir="results/rbf_model",
                             "all": {r["name"]: {"start": r["start"],
                                                 "improvement": r["improvement_vs_start"]}
                                     for r in rows if "start" in r},
-                            "note": "1 − MAE_grad / MAE_rls on the held-out test seed; > 0 "
-                                    "means gradient training improved"},
+                            "note": "1 − MAE_trained / MAE_start on the held-out test seed; "
+                                    "> 0 means the training improved; grad: "
+                                    "Levenberg-Marquardt free-run fit (fdi.fit_free_run)"},
         "hidden_sweep": sweep,
         "fault": {"kind": "speed_sensor", "magnitude": cfg.fault_magnitude,
                   "window_samples": list(cfg.fault_window), "models": fault_resp},

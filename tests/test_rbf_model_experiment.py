@@ -53,8 +53,9 @@ def test_table5_rows_and_both_lag_readings(run):
 
 
 def test_gradient_training_improves_on_rls(run):
-    """Gradient training through the free run beats its RLS start on the held-out
-    seed (mean scaled MAE over the four outputs, and speed and AFR each)."""
+    """Gradient training through the free run (the `grad*` rows: the library's
+    Levenberg–Marquardt free-run fit, `fdi.fit_free_run`) beats its RLS start on the
+    held-out seed (mean scaled MAE over the four outputs, and speed and AFR each)."""
     _, s = run
     for grad, rls in (("paper_text/grad", "paper_text/rls_tuned"),
                       ("paper_text/grad_linear", "paper_text/rls_tuned_linear")):
@@ -120,8 +121,8 @@ def test_hidden_sweep_and_timings(run):
 
 
 def test_metric_row_trains_and_improves_on_its_rls_start(run):
-    """The most accurate 15-unit row of the full run (u(k-2) lags, trainable metric,
-    linear tail, long gradient training). In quick mode (300 steps) its gradient
+    """The most accurate Adam-trained 15-unit row of the full run (u(k-2) lags, trainable
+    metric, linear tail, long gradient training). In quick mode (300 steps) its gradient
     steps must lower the training loss and stay finite, and the early-stopped model must
     still beat its RLS start on the test seed."""
     out, s = run
