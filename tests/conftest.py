@@ -1,6 +1,12 @@
 """Shared test set-up.
 
 - float64 everywhere (the library itself never flips this);
+- JAX's backend started here, with JAX's default of one CPU device (or what the user's
+  `XLA_FLAGS` ask for), so that a test calling the command line in-process
+  (`fdi.commands._runtime.configure`, which asks for one host device per core when the
+  backend has not started) cannot change the device count of the tests after it: the
+  sweep tests compare in-process runs with one-device subprocess runs byte for byte, and
+  another device count vectorises the scoring differently (`peak_score`'s last bits);
 - JAX's persistent compilation cache in a temporary folder that lives for this test run
   only, shared through `MVEM_FDI_CACHE` by the pytest-xdist workers (they inherit the
   variable from the controller) and by the command-line subprocesses the tests start.
@@ -25,6 +31,7 @@ if _CACHE.lower() not in ("off", "0", "none", ""):
     os.makedirs(_CACHE, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", _CACHE)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+jax.devices()  # the backend starts now (module docstring)
 
 
 def pytest_sessionfinish(session, exitstatus):

@@ -112,8 +112,10 @@ and `scenarios.csv` and `summary.json` are written from those files one chunk at
 `fdi.sweep.iter_results(DIR)` reads the chunks back. A sweep killed at any point (SIGKILL
 included) continues with `--resume`, which runs only the missing chunks and refuses a
 changed config or detector; the result equals an uninterrupted run's but for `timings`
-(and the detector's `cached` flag). A changed `[engine]` table counts as a changed
-config.
+(and the detector's `cached` flag) when it resumes on as many devices. Another device
+count that pads the chunks to the same size is accepted, but it vectorises the scoring
+differently, so `peak_score` may then differ in its last bits. A changed `[engine]`
+table counts as a changed config.
 
 Several processes (one machine or several; nothing needs a shared folder):
 
