@@ -9,6 +9,7 @@ calibration and hold-out, `calibration_samples` long).
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 import mvem_jax as mj
@@ -152,15 +153,31 @@ def calibration_plan(cfg: TrainConfig, seed: int):
             + [(f"hold:{i}", sr["holdout"][i], healthy, 0.0) for i in range(cfg.n_holdout)])
 
 
+CHUNK_ROWS = 250  # runs per compiled call of the closed-loop kernel and the residuals
+
+
 def simulate_plan(params, controller, plan, n_samples: int, cfg: TrainConfig,
                   tolerate: tuple[str, ...] = ()):
     """The closed-loop runs of a plan on the batched kernel; a `RuntimeError` naming the
     scenarios whose simulation failed, except those whose role starts with one of
-    `tolerate` (their `ok` is False in the result)."""
-    batch = make_batch([p[1] for p in plan], [p[2] for p in plan], [p[3] for p in plan],
-                       cfg.noise)
-    trajs = run_scenarios_batched(params, controller, batch, n_samples=n_samples, dt=cfg.dt,
+    `tolerate` (their `ok` is False in the result).
+
+    The runs go through the kernel `CHUNK_ROWS` at a time, the last chunk padded with
+    copies of its first run (dropped from the result): every plan of one run length then
+    uses one compiled kernel, whose compile costs far more than the padding's runs. Each
+    run draws its noise from its own seed, so a run's record does not depend on the
+    chunk it shares."""
+    parts = []
+    for i in range(0, len(plan), CHUNK_ROWS):
+        part = list(plan[i:i + CHUNK_ROWS])
+        rows = part + [part[0]] * (CHUNK_ROWS - len(part))
+        batch = make_batch([p[1] for p in rows], [p[2] for p in rows], [p[3] for p in rows],
+                           cfg.noise)
+        t = run_scenarios_batched(params, controller, batch, n_samples=n_samples, dt=cfg.dt,
                                   noise=cfg.noise)
+        parts.append(jax.tree.map(lambda x, n=len(part): x[:n], t))
+    trajs = parts[0] if len(parts) == 1 else jax.tree.map(
+        lambda *xs: jnp.concatenate(xs), *parts)
     jax.block_until_ready(trajs.y_meas)
     ok = np.asarray(trajs.ok)
     bad = [plan[i][0] for i in np.flatnonzero(~ok) if not plan[i][0].startswith(tolerate)]

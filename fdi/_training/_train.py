@@ -20,7 +20,7 @@ from ._bands import fit_bands
 from ._classify import fit_classifiers, fit_rejection
 from ._config import TRAIN_STAGES, StageLog, TrainConfig
 from ._model import fit_model
-from ._plans import calibration_plan, scenario_plans, simulate_plan
+from ._plans import CHUNK_ROWS, calibration_plan, scenario_plans, simulate_plan
 
 
 class TrainedDetector(eqx.Module):
@@ -104,14 +104,13 @@ def _without_film(y0):
 
 
 _residual_batch = eqx.filter_jit(jax.vmap(diagnose, in_axes=(None, 0, 0)))
-_CHUNK = 250  # calibration runs simulated (and their residuals computed) per call
 
 
 def _simulate_io(P, ctrl, plan, n_samples, cfg):
     """Inputs and measured outputs of a plan's runs, simulated in chunks (NumPy)."""
     U, Y = [], []
-    for i in range(0, len(plan), _CHUNK):
-        t = simulate_plan(P, ctrl, plan[i:i + _CHUNK], n_samples, cfg)
+    for i in range(0, len(plan), CHUNK_ROWS):
+        t = simulate_plan(P, ctrl, plan[i:i + CHUNK_ROWS], n_samples, cfg)
         U.append(np.asarray(inputs_of(t)))
         Y.append(np.asarray(t.y_meas))
         del t
@@ -119,11 +118,17 @@ def _simulate_io(P, ctrl, plan, n_samples, cfg):
 
 
 def _residuals_io(det, U, Y):
+    """Raw and filtered residuals of records (R, N, ·), `CHUNK_ROWS` records per call (the
+    last chunk padded with copies of its first record): one compile per record length."""
     raw, filt = [], []
-    for i in range(0, U.shape[0], _CHUNK):
-        d = _residual_batch(det, jnp.asarray(U[i:i + _CHUNK]), jnp.asarray(Y[i:i + _CHUNK]))
-        raw.append(np.asarray(d.raw))
-        filt.append(np.asarray(d.filtered))
+    for i in range(0, U.shape[0], CHUNK_ROWS):
+        u, y = (np.asarray(a[i:i + CHUNK_ROWS]) for a in (U, Y))
+        n = u.shape[0]
+        pad = [0] * (CHUNK_ROWS - n)
+        d = _residual_batch(det, jnp.asarray(np.concatenate([u, u[pad]])),
+                            jnp.asarray(np.concatenate([y, y[pad]])))
+        raw.append(np.asarray(d.raw)[:n])
+        filt.append(np.asarray(d.filtered)[:n])
     return np.concatenate(raw), np.concatenate(filt)
 
 
@@ -202,10 +207,8 @@ def train_detector(cfg: TrainConfig | None = None, seed: int = 0, *,
     st.start(TRAIN_STAGES[3])
     det0 = Detector(model, Thresholds.symmetric(jnp.ones(4)), None, cfg.filter_mu,
                     cfg.isolation_threshold, cfg.n_consecutive)
-    diag_all = _residual_batch(det0, U, Y)
-    diag_s = _residual_batch(det0, Us, Ys)
-    raw, filt = np.asarray(diag_all.raw), np.asarray(diag_all.filtered)
-    raw_s, filt_s = np.asarray(diag_s.raw), np.asarray(diag_s.filtered)
+    raw, filt = _residuals_io(det0, U, Y)
+    raw_s, filt_s = _residuals_io(det0, Us, Ys)
     raw_c, filt_c = _residuals_io(det0, Uc, Yc_meas)
     del Uc, Yc_meas
     st.done()
