@@ -129,13 +129,16 @@ def test_bad_inputs():
         simulate_closed_loop_batch(P, CTRL, th.at[0, 0].set(10.0))
     with pytest.raises(ValueError, match="start"):
         simulate_closed_loop_batch(P, CTRL, th, start="cold")
-    # traced values are checked inside the kernel (concrete ones by FaultSet itself)
-    bad = jnp.zeros((2, 6)).at[1, 0].set(1.5)
+    # traced values are checked inside the kernel (concrete ones by FaultSet itself); one
+    # compile, called with each bad argument in turn
+    run = jax.jit(lambda m, a: simulate_closed_loop_batch(
+        P, CTRL, a, faults=mj.FaultSet(m, jnp.zeros((2, 6)), jnp.ones((2, 6)))).ok)
+    good = jnp.zeros((2, 6))
+    assert np.all(np.asarray(run(good, th)))
     with pytest.raises(Exception, match="fault magnitude must be in"):
-        jax.jit(lambda m: simulate_closed_loop_batch(
-            P, CTRL, th, faults=mj.FaultSet(m, jnp.zeros((2, 6)), jnp.ones((2, 6)))).ok)(bad)
+        run(good.at[1, 0].set(1.5), th)
     with pytest.raises(Exception, match="throttle_deg must be finite"):
-        jax.jit(lambda a: simulate_closed_loop_batch(P, CTRL, a).ok)(th.at[1, 2].set(95.0))
+        run(good, th.at[1, 2].set(95.0))
 
 
 _SHARDED = textwrap.dedent("""

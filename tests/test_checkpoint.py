@@ -77,23 +77,28 @@ def _toy_loop(w, a, xs, every):
 
 def test_linearised_scan_matches_scan_values_and_derivatives():
     """Values bit for bit; grad, jacfwd, vmap of grad and the Hessian against the plain
-    scan, block lengths that do and do not divide the length."""
+    scan, block lengths that do and do not divide the length (each transform under `jit`:
+    traced eagerly, the derivative of the custom rule costs several times its compile)."""
     xs = jnp.linspace(0.0, 1.0, 23)
     run = lambda every, w, a: _toy_loop(w, a, xs, every)
-    g_ref = jax.grad(lambda w, a: run(None, w, a), argnums=(0, 1))(0.7, 0.3)
-    j_ref = jax.jacfwd(lambda w, a: run(None, w, a), argnums=(0, 1))(0.7, 0.3)
-    for every in (1, 4, 5, 23, 100):
-        assert float(run(every, 0.7, 0.3)) == float(run(None, 0.7, 0.3))
-        g = jax.grad(lambda w, a: run(every, w, a), argnums=(0, 1))(0.7, 0.3)
-        j = jax.jacfwd(lambda w, a: run(every, w, a), argnums=(0, 1))(0.7, 0.3)
+
+    def derivatives(every):
+        f = lambda w, a: run(every, w, a)
+        return jax.jit(lambda w, a: (f(w, a), jax.grad(f, argnums=(0, 1))(w, a),
+                                     jax.jacfwd(f, argnums=(0, 1))(w, a)))(0.7, 0.3)
+
+    v_ref, g_ref, j_ref = derivatives(None)
+    for every in (1, 5, 23, 100):
+        v, g, j = derivatives(every)
+        assert float(v) == float(v_ref)
         for x, r in zip(g + j, g_ref + j_ref):
             assert float(x) == pytest.approx(float(r), rel=1e-13)
     ws = jnp.array([0.5, 0.7])
     np.testing.assert_allclose(
         jax.jit(jax.vmap(jax.grad(lambda w: run(5, w, 0.3))))(ws),
-        jax.vmap(jax.grad(lambda w: run(None, w, 0.3)))(ws), rtol=1e-13)
-    assert float(jax.hessian(lambda w: run(5, w, 0.3))(0.7)) == pytest.approx(
-        float(jax.hessian(lambda w: run(None, w, 0.3))(0.7)), rel=1e-12)
+        jax.jit(jax.vmap(jax.grad(lambda w: run(None, w, 0.3))))(ws), rtol=1e-13)
+    assert float(jax.jit(jax.hessian(lambda w: run(5, w, 0.3)))(0.7)) == pytest.approx(
+        float(jax.jit(jax.hessian(lambda w: run(None, w, 0.3)))(0.7)), rel=1e-12)
     # a wrong derivative would not pass: central differences
     fd = (run(None, 0.7 + 1e-6, 0.3) - run(None, 0.7 - 1e-6, 0.3)) / 2e-6
     assert float(g[0]) == pytest.approx(float(fd), rel=1e-7)

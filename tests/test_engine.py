@@ -162,18 +162,21 @@ def test_rows_inputs_and_start():
 
 
 def test_jit_vmap_over_traces_and_faults():
+    """One `jit(vmap)` over traces and faults together: the row with the plain run's
+    inputs and a zero fault equals the plain run; a leak row lowers the pressure."""
     a, u = _ras(40)
     single = mj.simulate(P, a, u)
-    batch_a = jnp.stack([a, a[::-1]])
-    batch_u = jnp.stack([u, u[::-1]])
-    vm = jax.jit(jax.vmap(lambda x, y: mj.simulate(P, x, y).y_meas))(batch_a, batch_u)
-    np.testing.assert_allclose(np.asarray(vm[0]), np.asarray(single.y_meas), rtol=1e-12)
+    batch_a = jnp.stack([a, a[::-1], a])
+    batch_u = jnp.stack([u, u[::-1], u])
     faults = jax.vmap(lambda m: mj.FaultSet(jnp.zeros(6).at[4].set(m), jnp.full(6, 1.0),
-                                            jnp.full(6, 3.0)))(jnp.array([0.0, 0.1]))
-    out = jax.vmap(lambda f: mj.simulate(P, a, u, faults=f))(faults)
+                                            jnp.full(6, 3.0)))(jnp.array([0.0, 0.0, 0.1]))
+    out = jax.jit(jax.vmap(lambda x, y, f: mj.simulate(P, x, y, faults=f)))(batch_a, batch_u,
+                                                                          faults)
     np.testing.assert_allclose(np.asarray(out.y_meas[0]), np.asarray(single.y_meas), rtol=1e-12)
-    assert np.all(np.asarray(out.label[1, 10:30]) == 5) and np.all(out.label[1, :10] == 0)
-    assert float(out.y_true[1, 25, 1]) < float(out.y_true[0, 25, 1])  # a leak lowers p_i
+    assert not np.allclose(np.asarray(out.y_meas[1]), np.asarray(single.y_meas))
+    assert np.all(np.asarray(out.label[2, 10:30]) == 5) and np.all(out.label[2, :10] == 0)
+    assert np.all(np.asarray(out.label[:2]) == 0)
+    assert float(out.y_true[2, 25, 1]) < float(out.y_true[0, 25, 1])  # a leak lowers p_i
 
 
 def test_sensor_faults_and_noise():
@@ -211,7 +214,14 @@ def test_grad_wrt_parameter_matches_finite_differences():
     fd = (speed_at_end(0.47 + h) - speed_at_end(0.47 - h)) / (2 * h)
     assert np.isfinite(float(g))
     np.testing.assert_allclose(float(g), float(fd), rtol=1e-5)
-    # and forward mode through the steady start (implicit differentiation of the root)
+
+
+@pytest.mark.slow  # a second derivative compile of the solve; the default run's forward-mode
+# check through the rollout and the steady start is test_fit's Jacobian
+def test_forward_mode_through_the_steady_start_matches_finite_differences():
+    """Forward mode through the steady start (implicit differentiation of the root)."""
+    a, u = _ras(20)
+    h = 1e-6
     g2 = jax.jacfwd(lambda kb: mj.simulate(mj.replace_params(P, k_b=kb), a, u).y_true[-1, 0])(0.47)
     fd2 = (mj.simulate(mj.replace_params(P, k_b=0.47 + h), a, u).y_true[-1, 0]
            - mj.simulate(mj.replace_params(P, k_b=0.47 - h), a, u).y_true[-1, 0]) / (2 * h)

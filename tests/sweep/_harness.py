@@ -108,7 +108,7 @@ def config_text(det_dir) -> str:
     return CONFIG.format(detector=f'model = "{det_dir}"')
 
 
-def _tiny_detector(sim):
+def tiny_detector(sim):
     """An RLS model (8 units) on one healthy run, bands from another, and a small
     classifier on arbitrary labels: realistic residuals, cheap to build."""
     runs = [sim(jax.random.key(s), mj.no_faults()) for s in (101, 102)]
@@ -124,16 +124,16 @@ def _tiny_detector(sim):
     return fdi.Detector(model, bands, clf, 0.9, 0.1, 3)
 
 
-def tiny_setup():
-    """The nominal engine, its controller, the jitted single-scenario run of the sweep's
-    shape, and the tiny detector on it."""
+def tiny_engine():
+    """The nominal engine, its controller and the jitted single-scenario run of the
+    sweep's shape."""
     params = mj.EngineParams()
     controller = mj.default_controller(params)
     sim = jax.jit(lambda key, faults: run_scenario(
         params, controller, key, faults, 5e-5, 0.002, n_samples=N, dt=DT,
         schedule=dict(low_deg=20.0, high_deg=60.0, hold_min_samples=10,
                       hold_max_samples=40)))
-    return params, controller, sim, _tiny_detector(sim)
+    return params, controller, sim
 
 
 def free_port() -> int:

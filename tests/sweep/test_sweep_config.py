@@ -4,10 +4,13 @@ one step that resolves it against the detector, the memory estimate and the comm
 import argparse
 
 import pytest
-from _harness import CONFIG, config_text, write
+from _harness import CONFIG, ROOT, config_text, write
 
 import fdi
 from fdi.commands import sweep
+
+# a saved detector to name in the configs: these checks read its meta, not its arrays
+SAVED_DETECTOR = ROOT / "tests" / "data" / "detector_quick"
 
 
 @pytest.mark.parametrize("edit, error, match", [
@@ -32,21 +35,21 @@ from fdi.commands import sweep
     (("chunk = 4", "chunk = 4\ncontroller = \"tunned\""), sweep.SweepConfigError,
      "did you mean 'tuned'"),
 ])
-def test_bad_config_named_errors(tiny, tmp_path, edit, error, match):
+def test_bad_config_named_errors(tmp_path, edit, error, match):
     """Each mistake raises its error from reading the config or, for what depends on the
     detector's warm-up (the onsets), from `resolve` against the detector's meta."""
-    text = config_text(tiny["det_dir"])
+    text = config_text(SAVED_DETECTOR)
     assert edit[0] in text
-    meta = fdi.read_detector_meta(tiny["det_dir"])["meta"]
+    meta = fdi.read_detector_meta(SAVED_DETECTOR)["meta"]
     with pytest.raises(error, match=match):
         sweep.resolve(sweep.load_config(write(tmp_path, text.replace(edit[0], edit[1], 1))),
                       meta)
 
 
-def test_resolve_settles_the_warmup_from_the_detector(tiny, tmp_path):
+def test_resolve_settles_the_warmup_from_the_detector(tmp_path):
     """Without `warmup_samples`, the warm-up is the one the detector was trained with (its
     meta's `config.warmup`), else 50; the grace likewise; an onset inside it is refused."""
-    text = config_text(tiny["det_dir"]).replace("warmup_samples = 30\n", "").replace(
+    text = config_text(SAVED_DETECTOR).replace("warmup_samples = 30\n", "").replace(
         "grace_samples = 20\n", "")
     cfg = sweep.load_config(write(tmp_path, text))
     assert (cfg.warmup, cfg.grace) == (None, None)
@@ -58,8 +61,8 @@ def test_resolve_settles_the_warmup_from_the_detector(tiny, tmp_path):
         sweep.resolve(cfg, {"config": {"warmup": 101}})
 
 
-def test_empty_grid_missing_model_and_memory(tiny, tmp_path):
-    text = config_text(tiny["det_dir"])
+def test_empty_grid_missing_model_and_memory(tmp_path):
+    text = config_text(SAVED_DETECTOR)
     head = text[:text.index("[[fault]]")]
     with pytest.raises(sweep.EmptyGridError):
         sweep.load_config(write(tmp_path, head))
@@ -77,7 +80,7 @@ def test_empty_grid_missing_model_and_memory(tiny, tmp_path):
     sweep.check_memory(1024, 2070, available=64 * 2**30)
 
 
-def test_cli_parser(tiny, tmp_path):
+def test_cli_parser(tmp_path):
     ap = argparse.ArgumentParser(prog="mvem-fdi")
     sub = ap.add_subparsers(dest="command", required=True)
     sweep.add_parser(sub)
@@ -86,7 +89,7 @@ def test_cli_parser(tiny, tmp_path):
     assert (args.config, args.out, args.coordinator, args.num_processes, args.process_id) == \
         ("c.toml", "o", "127.0.0.1:1234", 2, 1)
     assert args.func is sweep.cmd_sweep
-    bad = write(tmp_path, config_text(tiny["det_dir"]).replace("chunk = 4", "chunkk = 4"))
+    bad = write(tmp_path, config_text(SAVED_DETECTOR).replace("chunk = 4", "chunkk = 4"))
     args = ap.parse_args(["sweep", "--config", str(bad), "--out", str(tmp_path / "o")])
     with pytest.raises(sweep.UnknownKeyError, match="did you mean 'chunk'"):
         args.func(args)
