@@ -13,13 +13,13 @@ _META = {"dt": DT, "note": "tiny test detector"}
 
 
 @pytest.fixture(scope="session")
-def tiny(tmp_path_factory, worker_id):
+def tiny(tmp_path_factory, request):
     """The tiny detector and its config. Under pytest-xdist the first worker to get here
     builds and saves the detector in the run's shared temporary folder and the others
     load it (a saved detector loads back bit for bit); a plain run builds its own."""
     base = tmp_path_factory.mktemp("sweep")
     params, controller, sim = tiny_engine()
-    if worker_id == "master":
+    if not hasattr(request.config, "workerinput"):  # not a pytest-xdist worker
         det_dir = fdi.save_detector(base / "det", tiny_detector(sim), _META)
     else:
         shared = tmp_path_factory.getbasetemp().parent / "tiny-sweep-detector"
