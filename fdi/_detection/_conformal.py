@@ -265,12 +265,12 @@ def widen_to_run_maxima(base: Thresholds, filtered: ArrayLike, *, n_consecutive:
     r = _checked_runs(base, filtered, n_consecutive, warmup)
     lo, hi = jnp.asarray(base.lower), jnp.asarray(base.upper)
 
-    def channel_max(c):
-        per_run = jax.vmap(lambda e: consecutive_score(e[:, c:c + 1], lo[c:c + 1],
-                                                       hi[c:c + 1], int(n_consecutive)))
-        return float(jnp.max(per_run(jnp.asarray(r))[:, int(warmup):]))
-
-    factors = np.array([channel_max(c) for c in range(base.n_out)])
+    # each channel alone: vmapped over channels (its column and band), then over runs
+    one = lambda e, lo_c, hi_c: consecutive_score(e[:, None], lo_c[None], hi_c[None],
+                                                  int(n_consecutive))
+    per_run = jax.vmap(jax.vmap(one, in_axes=(1, 0, 0)), in_axes=(0, None, None))
+    scores = per_run(jnp.asarray(r), lo, hi)  # (runs, channels, N)
+    factors = np.asarray(jnp.max(scores[:, :, int(warmup):], axis=(0, 2)), dtype=float)
     if not np.all(factors > 0):
         raise ValueError(f"the run maxima of channels {np.flatnonzero(~(factors > 0)).tolist()} "
                          "are not positive; the base bands do not fit these residuals")
