@@ -88,6 +88,10 @@ class Integrator(eqx.Module):
       `rk4`: 400 (40 steps per sample; measured 5.3e-5 after a 35° jump, 1.05e-3 with
       30 steps; 600 gives ~6e-6; unstable at 90°).
       `grading` multiplies each step: with many steps per sample lower it too.
+      Known limit of the `fast` default: a large tip-in from part load at low speed
+      (20° to 85° at about 2400 rpm) can carry the manifold pressure above ambient for
+      about a second, far outside the contract; 150 steps per second or more keeps the
+      contract on such cases (docs/engine.md, section 11).
     - `rtol`, `atol`: accurate path tolerances.
     - `max_steps`: accurate path: the most steps in one sample interval.
     - `grading` (`fast` only): each step of a sample is `grading` times the one before
