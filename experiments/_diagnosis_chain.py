@@ -1,27 +1,32 @@
 """Diagnosis without being told: the detector's alarm and the classifier's decision feed
 the estimator; and parameter fitting (`mvem_jax.fit_parameters`) on mismatched plants.
 
-**The chain** (`run_chain`): a Table 4 record of a plant (`_diagnosis_mismatch.PLANTS`,
-magnitudes paper·U(0.5, 1.5)) goes through `fdi.diagnose` with a detector trained on
-the nominal engine (`fdi.train_detector`, quick configuration). For each true
-fault, `locate` takes the first alarm at or after its onset (within `SEARCH` samples)
-as the detected onset k_a and the most frequent non-zero decision over the next
-`WINDOW` samples as the decided fault. The estimator then gets only these: the decided
-name, the window [k_a, k_a + `WINDOW`) and `estimate_onset=True` over `LEAD` samples
-either side of k_a (the record's fault duration is not used). Reported: how often the
+**The chain** (`run_chain`): a Table 4 record of a plant kind (`_diagnosis_mismatch.PLANTS`,
+the presets of `mvem_jax.make_plant`; magnitudes paper·U(0.5, 1.5)) goes through
+`fdi.diagnose` with a detector trained on the nominal engine (`fdi.train_detector`,
+quick configuration). The alarms are searched over the whole record, blind to the truth
+(`alarm_episodes`): every alarm run, runs fewer than `QUIET` alarm-free samples apart
+merged, is an episode starting at its first alarm sample k_a; its decided fault is the
+most frequent non-zero decision over [k_a, k_a + `WINDOW`) (`decide`). Each decided
+episode goes to the estimator with only these: the decided name, the window
+[k_a, k_a + `WINDOW`) and `estimate_onset=True` over `LEAD` samples either side of k_a
+(the record's fault duration is not used). Only the scoring looks at the truth
+(`attribute`): an episode that starts within `SEARCH` samples from a true onset (at or
+after it) is that fault's; a fault without one is missed, an episode without a fault is
+a false alarm (and what the estimator says on it is reported). Reported: how often the
 decision is right, the detection delay and the estimated onset's error (samples), the
-estimation error and coverage given a right decision, and what the estimator says when
-the decision is wrong (its σ̂ against the right decisions').
+estimation error and coverage given a right decision, what the estimator says when the
+decision is wrong (its σ̂ against the right decisions'), and the false-alarm episodes.
 
 **Fitting** (`run_fit`): an open-loop record (RAS throttle, nominal feed-forward + a
 fuel PRBS, noise 0.2 %) of a plant, `FIT_NAMES` fitted from their nominal values by
-multiple shooting; the other parameters stay nominal in the model. Plants:
-`member_fitted_only` (a fleet member dispersed in `FIT_NAMES` only: the model can match
-it exactly, the exact-replay reference), `fleet` (a member dispersed in every
-`FLEET_DISPERSION` field: V_i, s_i and friction differ but are not fitted) and
-`adiabatic` (nominal parameters, adiabatic manifold; the truth is the nominal value).
-Reported per name: the error against the plant's true value and the coverage of
-estimate ± 1.96·std_error.
+multiple shooting; the other parameters stay nominal in the model. Plants
+(`FIT_PLANTS`): `fitted_names_only` (an engine dispersed by 3 % in `FIT_NAMES` only: the
+model can match it exactly, the exact-model reference), `dispersion` (the preset's
+engine: V_i, s_i and friction differ too but are not fitted; k_b is not dispersed) and
+`adiabatic` (the preset: nominal parameters, adiabatic manifold; the truth is the
+nominal value). Reported per name: the error against the plant's true value and the
+coverage of estimate ± 1.96·std_error.
 """
 
 from __future__ import annotations
@@ -29,44 +34,66 @@ from __future__ import annotations
 import numpy as np
 
 from ._diagnosis_mismatch import (
+    CONTROL,
     DT,
-    FLEET_DISPERSION,
     NOISE,
-    PLANTS,
     Z95,
+    base_key,
     coverage_interval,
     draw_magnitudes,
     make_record,
-    member,
     summarise,
 )
 
-SEARCH = 60  # samples after a true onset in which its alarm is looked for
+SEARCH = 60  # samples after a true onset in which its episode may start (scoring only)
 WINDOW = 30  # samples from the alarm given to the estimator
 LEAD = 15  # onset candidates either side of the alarm
+QUIET = 20  # alarm-free samples that separate two alarm episodes
 FIT_NAMES = ("I_ac", "k_b", "m_at1", "tau_f")
-FIT_PLANTS = ("member_fitted_only", "fleet", "adiabatic")
+FIT_PLANTS = ("fitted_names_only", "dispersion", "adiabatic")
+FIT_DISPERSION = 0.03  # relative std of the fitted names in `fitted_names_only`
 
 
-def locate(alarm, decision, k_lo: int, k_hi: int, window: int = WINDOW):
-    """(first alarm sample in [k_lo, k_hi), decided class) or (None, 0) if no alarm; the
-    class is the most frequent non-zero decision over [k_a, k_a + window) (0 if none;
-    ties to the lower class)."""
+def alarm_episodes(alarm, quiet: int = QUIET) -> list[tuple[int, int]]:
+    """`[(start, stop), ...]` of the alarm runs of a whole `(N,)` record, runs separated
+    by fewer than `quiet` alarm-free samples merged (samples, stop exclusive)."""
     a = np.asarray(alarm, bool)
+    if a.ndim != 1:
+        raise ValueError(f"alarm must be an (N,) array; got {a.shape}")
+    if not (isinstance(quiet, int) and quiet >= 1):
+        raise ValueError(f"quiet must be an int >= 1, got {quiet!r}")
+    edges = np.diff(np.r_[0, a.astype(int), 0])
+    out: list[list[int]] = []
+    for lo, hi in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):
+        if out and lo - out[-1][1] < quiet:
+            out[-1][1] = int(hi)
+        else:
+            out.append([int(lo), int(hi)])
+    return [(lo, hi) for lo, hi in out]
+
+
+def decide(decision, k_a: int, window: int = WINDOW) -> int:
+    """The most frequent non-zero decision over [k_a, k_a + window) (0 if none; ties
+    to the lower class)."""
     d = np.asarray(decision, int)
-    if a.shape != d.shape or a.ndim != 1:
-        raise ValueError(f"alarm and decision must be (N,) arrays; got {a.shape}, {d.shape}")
-    if not 0 <= k_lo < k_hi:
-        raise ValueError(f"need 0 <= k_lo < k_hi, got {k_lo}, {k_hi}")
-    hits = np.flatnonzero(a[k_lo:k_hi])
-    if hits.size == 0:
-        return None, 0
-    k_a = k_lo + int(hits[0])
+    if d.ndim != 1 or not 0 <= k_a < d.size:
+        raise ValueError(f"need an (N,) decision and 0 <= k_a < N; got {d.shape}, {k_a}")
     seg = d[k_a:k_a + window]
     seg = seg[seg > 0]
-    if seg.size == 0:
-        return k_a, 0
-    return k_a, int(np.argmax(np.bincount(seg)))
+    return int(np.argmax(np.bincount(seg))) if seg.size else 0
+
+
+def attribute(starts, onsets, search: int = SEARCH) -> tuple[dict, list[int]]:
+    """Scoring: `({fault index: episode index}, [false-alarm episode indices])`; a fault
+    with onset k_on takes the first episode starting in [k_on, k_on + search)."""
+    starts = [int(k) for k in starts]
+    taken: dict[int, int] = {}
+    for i, k_on in enumerate(onsets):
+        hit = [e for e, k in enumerate(starts) if k_on <= k < k_on + search
+               and e not in taken.values()]
+        if hit:
+            taken[i] = hit[0]
+    return taken, [e for e in range(len(starts)) if e not in taken.values()]
 
 
 def train_detector(seed: int = 0, log=print, light: bool = False):
@@ -88,8 +115,24 @@ def train_detector(seed: int = 0, log=print, light: bool = False):
     return tr.detector
 
 
+def _estimate(P, ctrl, rec, name, k_a):
+    from fdi._diagnosis._estimate import estimate_fault
+
+    n = len(rec["y_meas"])
+    if k_a - LEAD < 1 or k_a + WINDOW > n:  # no room for the onset candidates
+        return {"estimated": False}
+    est = estimate_fault(P, ctrl, rec["throttle"], rec["y_meas"], name, (k_a - 0.5) * DT,
+                         (k_a + WINDOW - 0.5) * DT, dt=DT, fuel_offset_kg_s=rec["offset"],
+                         estimate_onset=True, lead=LEAD)
+    return {"estimated": True, "estimate": float(est.magnitude),
+            "std": float(est.magnitude_std), "sigma": float(est.sigma),
+            "onset_sample": round(float(est.onset_s) / DT + 0.5)}
+
+
 def run_chain(detector, *, plants, n_trials: int, seed: int = 0, log=print) -> dict:
-    """The name- and window-free chain on `n_trials` Table 4 records per plant."""
+    """The name- and window-free chain on `n_trials` Table 4 records per plant kind:
+    {"rows" (one per true fault), "false_alarms" (one per unattributed episode),
+    "summary", "config"}."""
     import time
 
     import jax
@@ -97,16 +140,15 @@ def run_chain(detector, *, plants, n_trials: int, seed: int = 0, log=print) -> d
 
     import fdi
     import mvem_jax as mj
-    from fdi._diagnosis._estimate import estimate_fault
 
     P = mj.EngineParams()
     ctrl = mj.default_controller(P)
     diag = jax.jit(fdi.diagnose)
-    rows = []
+    rows, false_alarms = [], []
+    onsets = [k for _, k in fdi.TABLE4_ONSETS]
     for plant in plants:
         t = time.perf_counter()
-        ip = PLANTS.index(plant)
-        base = jax.random.key(800_000 + 10_000 * int(seed) + 1000 * ip)
+        base = base_key(plant, seed, 800_000)
         for j in range(n_trials):
             k = jax.random.fold_in(base, j)
             mags = draw_magnitudes(jax.random.fold_in(k, 1))
@@ -114,39 +156,50 @@ def run_chain(detector, *, plants, n_trials: int, seed: int = 0, log=print) -> d
             u = jnp.stack([rec["throttle"], jnp.asarray(rec["fuel"])], -1)
             d = diag(detector, u, jnp.asarray(rec["y_meas"]))
             alarm, decision = np.asarray(d.alarm), np.asarray(d.decision)
-            for i, (name, k_on) in enumerate(fdi.TABLE4_ONSETS):
-                k_a, cls = locate(alarm, decision, k_on, k_on + SEARCH)
-                row = {"plant": plant, "trial": j, "fault": name, "true": mags[name],
-                       "true_onset": k_on, "detected": k_a is not None,
-                       "alarm_sample": k_a, "decided": mj.FAULT_NAMES[cls - 1] if cls else
-                       None, "right": cls == i + 1}
+            # blind to the truth: every episode of the record, decided and estimated
+            eps = []
+            for k_a, k_end in alarm_episodes(alarm):
+                cls = decide(decision, k_a)
+                ep = {"plant": plant, "trial": j, "alarm_sample": k_a, "alarm_stop": k_end,
+                      "decided": mj.FAULT_NAMES[cls - 1] if cls else None}
                 if cls:
-                    est = estimate_fault(P, ctrl, rec["throttle"], rec["y_meas"],
-                                         row["decided"], (k_a - 0.5) * DT,
-                                         (k_a + WINDOW - 0.5) * DT, dt=DT,
-                                         estimate_onset=True, lead=LEAD)
-                    row.update(estimate=float(est.magnitude), std=float(est.magnitude_std),
-                               sigma=float(est.sigma),
-                               onset_error_samples=round(float(est.onset_s) / DT + 0.5)
-                               - k_on)
+                    ep.update(_estimate(P, ctrl, rec, ep["decided"], k_a))
+                eps.append(ep)
+            # scoring
+            taken, spare = attribute([e["alarm_sample"] for e in eps], onsets)
+            for i, (name, k_on) in enumerate(fdi.TABLE4_ONSETS):
+                ep = eps[taken[i]] if i in taken else {}
+                row = {"plant": plant, "trial": j, "fault": name, "true": mags[name],
+                       "true_onset": k_on, "detected": i in taken,
+                       "alarm_sample": ep.get("alarm_sample"),
+                       "decided": ep.get("decided"), "right": ep.get("decided") == name}
+                if ep.get("estimated"):
+                    row.update({k: ep[k] for k in ("estimate", "std", "sigma")},
+                               onset_error_samples=ep["onset_sample"] - k_on)
                 rows.append(row)
+            false_alarms += [eps[e] for e in spare]
         log(f"  chain on {plant}: {n_trials} records ({time.perf_counter() - t:.1f} s)")
-    return {"rows": rows, "summary": {p: chain_summary([r for r in rows if r["plant"] == p])
-                                      for p in plants},
-            "config": {"search_samples": SEARCH, "window_samples": WINDOW,
-                       "onset_lead_samples": LEAD, "n_trials": n_trials,
-                       "plants": list(plants)}}
+    summary = {p: chain_summary([r for r in rows if r["plant"] == p],
+                                [r for r in false_alarms if r["plant"] == p], n_trials)
+               for p in plants}
+    return {"rows": rows, "false_alarms": false_alarms, "summary": summary,
+            "config": {"alarm_search": "whole record, blind to the truth (alarm_episodes)",
+                       "quiet_samples": QUIET, "attribution_search_samples": SEARCH,
+                       "window_samples": WINDOW, "onset_lead_samples": LEAD,
+                       "n_trials": n_trials, "plants": list(plants)}}
 
 
-def chain_summary(rows: list[dict]) -> dict:
-    """Decision rate, delays and the estimates given right / wrong decisions."""
+def chain_summary(rows: list[dict], false_alarms: list[dict] | None = None,
+                  n_records: int | None = None) -> dict:
+    """Decision rate, delays, the estimates given right / wrong decisions and the false-
+    alarm episodes (per record, decided ones, and how many of their intervals exclude 0)."""
     n = len(rows)
     det = [r for r in rows if r["detected"]]
-    right = [r for r in rows if r["right"]]
+    right = [r for r in rows if r["right"] and "estimate" in r]
     wrong = [r for r in rows if r.get("decided") and not r["right"]]
-    out = {"n": n, "detected": len(det) / n, "right_decision": len(right) / n,
+    out = {"n": n, "detected": len(det) / n, "right_decision": sum(r["right"] for r in rows) / n,
            "wrong_decision": len(wrong) / n,
-           "undecided_or_missed": (n - len(right) - len(wrong)) / n,
+           "undecided_or_missed": (n - sum(r["right"] for r in rows) - len(wrong)) / n,
            "median_detection_delay_samples": (float(np.median(
                [r["alarm_sample"] - r["true_onset"] for r in det])) if det else None)}
     if right:
@@ -156,15 +209,40 @@ def chain_summary(rows: list[dict]) -> dict:
                                       "within_3": float(np.mean(np.abs(oe) <= 3))}
         out["estimation_given_right"] = summarise(right)
         out["median_sigma_right"] = float(np.median([r["sigma"] for r in right]))
+    wrong_est = [r for r in wrong if "sigma" in r]
+    if wrong_est:
+        out["median_sigma_wrong"] = float(np.median([r["sigma"] for r in wrong_est]))
     if wrong:
-        out["median_sigma_wrong"] = float(np.median([r["sigma"] for r in wrong]))
         out["wrong_pairs"] = sorted({f"{r['fault']}->{r['decided']}" for r in wrong})
+    if false_alarms is not None:
+        fa = [e for e in false_alarms if e.get("estimated")]
+        out["false_alarms"] = {
+            "episodes": len(false_alarms),
+            "per_record": len(false_alarms) / n_records if n_records else None,
+            "decided": sum(e["decided"] is not None for e in false_alarms),
+            "estimated": len(fa),
+            "interval_excludes_zero": sum(abs(e["estimate"]) > Z95 * e["std"] for e in fa),
+            "first_alarm_samples": sorted({e["alarm_sample"] for e in false_alarms})[:20]}
     return out
+
+
+def fit_truth(plant: str, key):
+    """(true EngineParams, Plant or None) of a fit plant kind (`FIT_PLANTS`)."""
+    import mvem_jax as mj
+
+    if plant == "fitted_names_only":
+        disp = mj.Plant(dispersion=tuple((n, FIT_DISPERSION) for n in sorted(FIT_NAMES)))
+        return disp.sample_engine(key), None
+    if plant in ("dispersion", "adiabatic"):
+        pl = mj.make_plant(plant)
+        return (pl.sample_engine(key) if pl.dispersion else mj.EngineParams()), pl
+    raise ValueError(f"plant={plant!r} is not one of {FIT_PLANTS}")
 
 
 def run_fit(*, n_trials: int, n_samples: int, seed: int = 0, plants=FIT_PLANTS,
             log=print) -> dict:
-    """`mvem_jax.fit_parameters` on open-loop records of mismatched plants."""
+    """`mvem_jax.fit_parameters` on open-loop records (`n_samples` at `DT` s) of
+    mismatched plants (`mvem_jax.simulate(plant=...)`)."""
     import time
 
     import jax
@@ -175,26 +253,17 @@ def run_fit(*, n_trials: int, n_samples: int, seed: int = 0, plants=FIT_PLANTS,
     nominal = mj.EngineParams()
     table = mj.calibrate_feedforward(nominal)
     rows = []
-    for ip, plant in enumerate(plants):
+    for plant in plants:
+        ip = FIT_PLANTS.index(plant)
         t = time.perf_counter()
         for j in range(n_trials):
             k = jax.random.fold_in(jax.random.key(700_000 + 10_000 * int(seed) + 1000 * ip), j)
             k_p, k_thr, k_fuel, k_noise = jax.random.split(k, 4)
-            opts = mj.ModelOptions()
-            if plant == "member_fitted_only":
-                truth = member(mj.sample_fleet(k_p, 1, {n: FLEET_DISPERSION[n]
-                                                     for n in FIT_NAMES}), 0)
-            elif plant == "fleet":
-                truth = member(mj.sample_fleet(k_p, 1, FLEET_DISPERSION), 0)
-            elif plant == "adiabatic":
-                truth, opts = nominal, mj.ModelOptions(pressure_form="adiabatic")
-            else:
-                raise ValueError(f"plant={plant!r} is not one of {FIT_PLANTS}")
+            truth, pl = fit_truth(plant, k_p)
             thr = mj.random_amplitude_sequence(k_thr, n_samples, low_deg=20.0, high_deg=60.0,
                                                hold_min_samples=10, hold_max_samples=30)
             fuel = table(thr) + mj.prbs(k_fuel, n_samples, 3e-5, clock_samples=2)
-            traj = mj.simulate(truth, thr, fuel, dt=DT, options=opts, noise=NOISE,
-                               key=k_noise)
+            traj = mj.simulate(truth, thr, fuel, dt=DT, noise=NOISE, key=k_noise, plant=pl)
             if not bool(traj.ok):
                 raise RuntimeError(f"fit study: the {plant} simulation failed")
             true = {n: float(getattr(truth, n)) for n in FIT_NAMES}
@@ -227,14 +296,15 @@ def run_fit(*, n_trials: int, n_samples: int, seed: int = 0, plants=FIT_PLANTS,
     return {"rows": rows, "summary": summary,
             "config": {"names": list(FIT_NAMES), "n_trials": n_trials,
                        "n_samples": n_samples, "noise": NOISE, "loss": "multiple_shooting",
-                       "window": 20, "start": "nominal values", "plants": list(plants)}}
+                       "window": 20, "start": "nominal values", "plants": list(plants),
+                       "fitted_names_only_dispersion": FIT_DISPERSION}}
 
 
 def fit_table(summary: dict) -> str:
     lines = [f"{'plant':<34}{'name':<8}{'n':>4}{'mean|e|%':>10}{'worst%':>9}{'bias%':>8}"
              f"{'se%':>7}{'cover':>7}"]
     for plant, by in summary.items():
-        label = plant + (" (exact model)" if plant == "member_fitted_only" else "")
+        label = plant + (" (exact model)" if plant == "fitted_names_only" else "")
         for n, v in by.items():
             lines.append(f"{label:<34}{n:<8}{v['n']:>4}{v['mean_abs_rel_error_pct']:>10.2f}"
                          f"{v['worst_abs_rel_error_pct']:>9.2f}{v['bias_pct']:>8.2f}"
@@ -244,15 +314,19 @@ def fit_table(summary: dict) -> str:
 
 def chain_table(summary: dict) -> str:
     lines = [f"{'plant':<28}{'n':>4}{'right':>7}{'wrong':>7}{'none':>6}{'delay':>7}"
-             f"{'|onset err|':>12}{'mean|e|%':>10}{'bias%':>8}{'cover':>7}"]
+             f"{'|onset err|':>12}{'mean|e|%':>10}{'bias%':>8}{'cover':>7}{'false/rec':>10}"]
     for plant, v in summary.items():
         e = v.get("estimation_given_right", {})
         oe = v.get("onset_error_samples", {})
-        label = plant + (" (exact replay)" if plant == "exact_replay" else "")
+        fa = v.get("false_alarms") or {}
+        label = plant + (" (exact replay)" if plant == CONTROL else "")
+        delay = v["median_detection_delay_samples"]
+        per_rec = fa.get("per_record")
         lines.append(f"{label:<28}{v['n']:>4}{v['right_decision']:>7.2f}"
                      f"{v['wrong_decision']:>7.2f}{v['undecided_or_missed']:>6.2f}"
-                     f"{v['median_detection_delay_samples'] or np.nan:>7.1f}"
+                     f"{np.nan if delay is None else delay:>7.1f}"
                      f"{oe.get('median_abs', np.nan):>12.1f}"
                      f"{e.get('mean_abs_rel_error_pct', np.nan):>10.2f}"
-                     f"{e.get('bias_pct', np.nan):>8.2f}{e.get('coverage_95', np.nan):>7.2f}")
+                     f"{e.get('bias_pct', np.nan):>8.2f}{e.get('coverage_95', np.nan):>7.2f}"
+                     f"{np.nan if per_rec is None else per_rec:>10.2f}")
     return "\n".join(lines)

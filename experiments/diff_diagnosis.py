@@ -13,13 +13,16 @@
    ±1σ error bars; the issue's target is 10 % relative error at the paper's magnitudes.
 
 3. **Mismatched plants** (`experiments._diagnosis_mismatch`, `experiments._diagnosis_chain`):
-   the same estimator (nominal model) on records of plants that are not its model (fleet
-   members at 3 % dispersion, the adiabatic manifold, no transport delay, sensor lags),
-   with the exact-replay case beside them, labelled as such: error, bias and coverage of
-   the stated 95 % intervals (plain and inflated by a mismatch term from fault-free
-   records); the name- and window-free chain (the detector's alarm and classifier feed
-   the estimator); and `mvem_jax.fit_parameters` on mismatched open-loop records (full
-   mode only). Summaries in `metrics.json` under `mismatch`, the rows in `mismatch.json`.
+   the same estimator (nominal model) on records of the library's plant variants
+   (`mvem_jax.make_plant`: fuel-film map, slow EGO sensor, coloured noise, drift, adiabatic
+   manifold, 3 % parameter dispersion, and their combination `mismatched`), with the
+   `nominal` plant (the exact replay) beside them, labelled as such: error, bias and
+   coverage of the stated 95 % intervals, plain and inflated by a mismatch term τ
+   calibrated on fault-free records of the *other* mismatch kinds (leave one kind out; the
+   same-kind τ beside it as a labelled oracle reference); the name- and window-free chain
+   (the detector's alarms, searched over the whole record, and its classifier feed the
+   estimator); and `mvem_jax.fit_parameters` on mismatched open-loop records (full mode
+   only). Summaries in `metrics.json` under `mismatch`, the rows in `mismatch.json`.
 
 Protocol: sample period 0.1 s (as `mvem-fdi reproduce`); records from the closed loop
 with the model-calibrated feed-forward table and the paper's PID, noise 0.2 % relative on
@@ -56,7 +59,7 @@ def _sweep_magnitudes(paper: float, quick: bool) -> list[float]:
 # the mismatched-plant studies: (scored records per plant, fault-free calibration records,
 # chain records per plant, fit records per plant; 0 = not run)
 MISMATCH_SIZES = {True: (2, 1, 1, 0), False: (50, 20, 20, 20)}
-CHAIN_PLANTS = {True: ("exact_replay",), False: ("exact_replay", "fleet", "adiabatic")}
+CHAIN_PLANTS = {True: ("nominal",), False: ("nominal", "dispersion", "adiabatic", "mismatched")}
 
 
 def main(*, quick: bool = False, seed: int = 0, out_dir="results/diff_diagnosis",
@@ -355,7 +358,7 @@ def _mismatch(quick, seed, detector_dir, log):
            "chain": {k: chain[k] for k in ("summary", "config")},
            "headline": dm.headline(est["summary"])}
     rows = {"estimation": est["rows"], "calibration": est["calibration_rows"],
-            "chain": chain["rows"]}
+            "chain": chain["rows"], "chain_false_alarms": chain["false_alarms"]}
     if n_fit:
         log("mismatched plants: parameter fitting")
         fit = dc.run_fit(n_trials=n_fit, n_samples=600, seed=seed, log=log)
@@ -370,10 +373,13 @@ def _mismatch_tables(mm) -> str:
     from ._diagnosis_chain import chain_table, fit_table
     from ._diagnosis_mismatch import table
 
-    parts = ["fault-size estimation by plant (nominal estimator; faults pooled; "
-             "cover = 95 % interval coverage, infl. = with the mismatch term):",
+    parts = ["fault-size estimation by plant kind (nominal estimator; faults pooled; "
+             "cover = 95 % interval coverage; infl. = with tau of the other kinds; "
+             "oracle = with tau of the same kind, a reference):",
              table(mm["estimation"]["summary"]),
-             "name and window from the detector (estimation given a right decision):",
+             "name and window from the detector, alarms searched over the whole record "
+             "(estimation given a right decision; false/rec = false-alarm episodes per "
+             "record):",
              chain_table(mm["chain"]["summary"])]
     if "summary" in mm["fit"]:
         parts += ["parameter fitting (fit_parameters) on mismatched open-loop records:",

@@ -3,7 +3,7 @@
 Three paths, all `diffeqsolve` calls over one sample interval [t_k, t_k + dt):
 - `fast` (default): `ExpRK4`, a fixed-step exponential RK4 that integrates the stiff
   pressure's ∂ṗ/∂p exactly (`mvem_jax._expint`, `mvem_jax._jacobian`), so wide-open
-  throttle costs nothing extra: 10 graded steps per 0.1-s sample (40 right-hand sides)
+  throttle costs nothing extra: 12 graded steps per 0.1-s sample (48 right-hand sides)
   meet the accuracy contract, also at 90° where RK4-40 does not (it is unstable there:
   h·∂ṗ/∂p ≈ −4.7; 2.5e-2 off at a constant 90° in `tests/test_solver.py`'s cases).
 - `rk4`: our fused fixed-step classical RK4 (`FusedRK4`), 40 steps per 0.1-s sample (160
@@ -32,7 +32,7 @@ from ._jacobian import stiff_diagonal
 METHODS = ("fast", "rk4", "accurate")
 FIXED_STEP_METHODS = ("fast", "rk4")
 # steps per second of simulated time by method: see `Integrator`
-DEFAULT_STEPS_PER_SECOND = {"fast": 100, "rk4": 400, "accurate": 400}
+DEFAULT_STEPS_PER_SECOND = {"fast": 120, "rk4": 400, "accurate": 400}
 DEFAULT_GRADING = 1.2
 
 
@@ -80,22 +80,20 @@ class Integrator(eqx.Module):
       `FusedRK4`) or `"accurate"` (adaptive Tsit5).
     - `steps_per_second`: fixed-step paths: steps per second of simulated time (the
       step count per sample is ceil(dt·steps_per_second)); `None` picks the method's
-      default. `fast`: 100 (10 steps per 0.1-s sample) keeps the accuracy contract of
-      docs/engine.md section 11 (1e-3 of the adaptive reference on every output, also right
-      after one-sample throttle jumps of 35° and at 15° and 90°; `tests/test_solver.py`).
+      default. `fast`: 120 (12 steps per 0.1-s sample) keeps the accuracy contract of
+      docs/engine.md section 11 (1e-3 of the adaptive reference on every state and output,
+      also right after one-sample throttle jumps of 35°, at 15° and 90°, and on tip-ins
+      from part load to wide-open throttle; `tests/test_solver.py`). With 10 steps the
+      tip-ins miss it (1.1e-3 with 11, 2.7e-3 with 10 on the benchmark's accuracy set).
       The finer setting for 1e-4: `Integrator(steps_per_second=400, grading=1.05)`
       (1.9e-6 on `tests/test_engine.py`'s 20–60° case; the default gives 2.6e-4 there).
       `rk4`: 400 (40 steps per sample; measured 5.3e-5 after a 35° jump, 1.05e-3 with
       30 steps; 600 gives ~6e-6; unstable at 90°).
       `grading` multiplies each step: with many steps per sample lower it too.
-      Known limit of the `fast` default: a large tip-in from part load at low speed
-      (20° to 85° at about 2400 rpm) can carry the manifold pressure above ambient for
-      about a second, far outside the contract; 150 steps per second or more keeps the
-      contract on such cases (docs/engine.md, section 11).
     - `rtol`, `atol`: accurate path tolerances.
     - `max_steps`: accurate path: the most steps in one sample interval.
     - `grading` (`fast` only): each step of a sample is `grading` times the one before
-      (default 1.2: 10 steps of 3.9 to 19.9 ms). Throttle, fuel and faults change at the
+      (default 1.2: 12 steps of 2.5 to 18.8 ms). Throttle, fuel and faults change at the
       sample instants, so the fast manifold transients start there; with 10 equal steps
       35° jumps to and from 90° were off by 6.7e-3 in AFR, graded by 1.2 by 3.3e-4
       (float32; worst over the stiff cases of `tests/test_solver.py` 6.4e-4, at 15°).

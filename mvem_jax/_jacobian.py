@@ -17,11 +17,22 @@ from ._state import EngineState
 
 _TINY = 1e-12  # the guard of `_submodels.throttle_beta2`
 
+KINK_MARGIN = 3e-3
+"""From p_r = 1 − `KINK_MARGIN` up, the pressure entry `ExpRK4` uses (`stiff_diagonal`)
+is held at its value there instead of following the exact slope (which grows without
+bound towards p_r = 1 and is 0 above, where β2 is clipped). Near wide-open throttle the
+manifold settles just below ambient, where the slope is about −1900 /s; with the exact
+entry, a step that starts at or above ambient (entry: the port flow's −14 /s) would take
+its stages into that stiff region explicitly. Below 1 − `KINK_MARGIN` the entry is the
+exact slope. The choice and its measurements: docs/engine.md, section 11."""
 
-def throttle_flow_slope(params, throttle_deg, p_i):
+
+def throttle_flow_slope(params, throttle_deg, p_i, margin: float = 0.0):
     """∂ṁ_at/∂p_i [kg/(s·bar)]: 0 when choked or at p_r ≥ 1, else
-    m_at1·p_a/√T_a·β1·dβ2/dp with dβ2/dp = −z/√(1 − z²)/((1 − p_c)·p_a)."""
-    p_r = jnp.clip(p_i * (1.0 / params.p_a), 0.0, 1.0)
+    m_at1·p_a/√T_a·β1·dβ2/dp with dβ2/dp = −z/√(1 − z²)/((1 − p_c)·p_a). With
+    `margin` > 0, p_r is first clipped to 1 − `margin` (the slope there holds above it:
+    `KINK_MARGIN`)."""
+    p_r = jnp.clip(p_i * (1.0 / params.p_a), 0.0, 1.0 - margin)
     scale = 1.0 / (1.0 - params.p_c)
     z = (p_r - params.p_c) * scale
     root = jnp.sqrt(jnp.maximum(1.0 - z**2, _TINY))
@@ -42,9 +53,10 @@ STIFF_FIELDS = ("p_i",)
 
 
 def stiff_diagonal(t, y: EngineState, args, fields=STIFF_FIELDS) -> EngineState:
-    """`jacobian_diagonal` with the entries outside `fields` the literal 0 (so that
-    `ExpRK4` evaluates no φ for them)."""
-    full = jacobian_diagonal(t, y, args)
+    """`jacobian_diagonal` with the throttle slope held from p_r = 1 − `KINK_MARGIN`
+    up, and the entries outside `fields` the literal 0 (so that `ExpRK4` evaluates no φ
+    for them)."""
+    full = jacobian_diagonal(t, y, args, margin=KINK_MARGIN)
     return EngineState(*(getattr(full, k) if k in fields else 0.0 for k in FIELDS))
 
 
@@ -53,15 +65,17 @@ def stiff_rows(fields=STIFF_FIELDS) -> tuple[int, ...]:
     return tuple(FIELDS.index(k) for k in fields)
 
 
-def jacobian_diagonal(t, y: EngineState, args) -> EngineState:
+def jacobian_diagonal(t, y: EngineState, args, margin: float = 0.0) -> EngineState:
     """diag(∂f/∂y) of `vector_field` at (t, y) with `args = (params, inputs, active,
-    options)`; the speed entry is 0 (see the module docstring). Units: 1/s."""
+    options)`; the speed entry is 0 (see the module docstring). Units: 1/s. `margin`:
+    the throttle slope's (`throttle_flow_slope`; 0, the default, is the exact
+    diagonal)."""
     del t
     params, inputs, active, options = args
     R, V, kappa, T_a = params.R, params.V_i, params.kappa, params.T_a
     r_v = R / V
     m_at = sm.throttle_flow(params, inputs.throttle_deg, y.p_i)
-    dm_at = throttle_flow_slope(params, inputs.throttle_deg, y.p_i)
+    dm_at = throttle_flow_slope(params, inputs.throttle_deg, y.p_i, margin)
     c_ap = params.V_d / (120.0 * R) * y.n  # ṁ_ap = c_ap·(s_i·p_i + y_i)/T_i
     dm_ap = c_ap * params.s_i / y.T_i
     leak = active[LEAK]

@@ -43,6 +43,7 @@ def _cast(tree, dtype):
         lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, tree)
 
 
+@pytest.mark.slow  # both fast paths compiled; the default run checks each against the adaptive path
 def test_equals_vmap_of_per_scenario_fast_path():
     """Same closed loop as vmap(simulate_closed_loop): every field, with faults, noise,
     padding (5 scenarios in blocks of 2) and the full record."""

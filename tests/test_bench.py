@@ -75,7 +75,7 @@ def test_quick_bench_writes_every_documented_key(quick):
     # float32 carries float32 rounding: its error exceeds float64's on the same kernel
     assert by[("batched_exprk4", "float32")] > by[("batched_exprk4", "float64")]
     steps = {r["implementation"]: r["rhs_per_sample"] for r in rows}
-    assert steps["rk4_40"] == 160 and steps["batched_exprk4"] == 40
+    assert steps["rk4_40"] == 160 and steps["batched_exprk4"] == 48
     assert steps["rk4_min"] == 4 * res["rk4_min"]["steps_per_sample"]
     for name in ("scipy_per_sample", "numpy_fixed_step"):
         assert on_disk["baselines"][name]["samples_per_s"] > 0

@@ -28,8 +28,9 @@ PY_PAGES = [p for p in PAGES if blocks(p, "python")]
 
 
 # pages whose blocks train models run in the slow set (minutes on 2 busy cores), and the
-# closed-loop page (~15 s of compiles; its APIs are tested by test_closed_loop)
-_SLOW = {"training.md", "detection.md", "fitting.md", "closed_loop.md"}
+# closed-loop and simulation pages (15-20 s of compiles each; their APIs are tested by
+# test_closed_loop and test_engine)
+_SLOW = {"training.md", "detection.md", "fitting.md", "closed_loop.md", "simulate.md"}
 
 
 @pytest.mark.parametrize("page", [pytest.param(p, marks=pytest.mark.slow) if p.name in _SLOW

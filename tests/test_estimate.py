@@ -153,9 +153,11 @@ def test_diff_diagnosis_experiment_quick(tmp_path):
     for name in ("signatures.png", "estimates.png", "metrics.json", "numbers.npz",
                  "coverage.png", "mismatch.json"):
         assert (tmp_path / name).is_file()
-    # the mismatched plants beside the exact replay, labelled as such
+    # the plant variants beside the control (the exact replay), labelled as such
     head = m["mismatch"]["headline"]
-    assert head["exact_replay"]["label"].startswith("exact replay")
-    assert {"fleet", "adiabatic", "no_delay", "sensor_lag"} <= set(head)
-    assert head["exact_replay"]["replay"]["mean_abs_rel_error_pct"] < 2.0
-    assert m["mismatch"]["chain"]["summary"]["exact_replay"]["right_decision"] >= 5 / 6
+    assert head["nominal"]["label"].startswith("exact replay")
+    assert set(head) == set(mj.PLANT_NAMES)
+    assert head["nominal"]["replay"]["mean_abs_rel_error_pct"] < 2.0
+    cal = m["mismatch"]["estimation"]["config"]["tau_calibrated_on"]
+    assert all(k not in v and "nominal" not in v for k, v in cal.items())
+    assert m["mismatch"]["chain"]["summary"]["nominal"]["right_decision"] >= 5 / 6

@@ -100,6 +100,7 @@ def _fd_jacobian(f, u, h):
     return np.stack([np.asarray(c) for c in cols], axis=1)
 
 
+@pytest.mark.slow  # central differences of every parameter through the closed loop
 def test_jacobian_matches_finite_differences(record):
     """Full loss: ∇(½‖r‖²) = J^T r by forward mode (through the rollout and the steady
     start by the implicit function theorem) against central differences, float64; at the
@@ -129,6 +130,7 @@ def test_jacobian_matches_finite_differences(record):
     np.testing.assert_allclose(np.asarray(jac), fd, rtol=0, atol=1e-6 * np.max(np.abs(fd)))
 
 
+@pytest.mark.slow  # a bounded Gauss-Newton fit through the closed loop
 def test_bounds_are_respected(record):
     """A bound below the truth: the estimate stays inside it and is flagged."""
     res = fit_parameters(record, NAMES, start=START, truth=TRUTH, loss="full",

@@ -1,9 +1,14 @@
-"""The detector of `mvem-fdi reproduce`, trained small (`SMALL`: fewer calibration runs,
-short classifier runs, one model candidate) by `fdi.train_detector`, scored on seeds no
-training step used: fault-free FAR, detection and isolation of the Table 4 sequence
-against bounds that a broken detector misses. The same scoring of two broken detectors
-(the bands halved, the classifier replaced by a constant) must fail those bounds, so the
-check can fail."""
+"""The headline check: the detector of `mvem-fdi reproduce` scored on seeds no training
+step used (fault-free FAR of long runs and of calibration-length hold-out runs, detection
+and isolation of the Table 4 sequence) against bounds that a broken detector misses; the
+same scoring of two broken detectors (the bands halved, the classifier replaced by a
+constant) must fail those bounds, so the check can fail.
+
+Default run: the saved `mvem-fdi train --quick --seed 0` detector (tests/data/
+detector_quick; the slow `tests/test_train_command.py` checks that training makes it
+again), on seeds of its registry's test and hold-out ranges past those its training
+used or scored. Slow: a detector trained small here (`SMALL`, `fdi.train_detector`) on
+its own fresh seeds, with the model record and `train`'s record of it."""
 
 import json
 
@@ -12,10 +17,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_train_command import _check_record
+from test_train_command import SAVED, _check_record
 
 import fdi
 import mvem_jax as mj
+from fdi._training._plans import simulate_plan
 from fdi.commands.train import train_record
 
 # the target 2e-3 needs n >= 499 calibration runs (per run: P(any false alarm) <= 1/500);
@@ -40,6 +46,50 @@ def trained():
     return fdi.train_detector(SMALL, 0, n_test=N_TEST)
 
 
+class Scored:
+    """What `headline` reads, for the saved detector on fresh seeds (`saved`)."""
+
+    def __init__(self, detector, config, raw, filtered, labels, n_test, n_hold):
+        self.detector, self.config = detector, config
+        self.role = {f"test:{j}": j for j in range(n_test)}
+        self.role |= {f"ff:{j}": n_test + j for j in range(n_test)}
+        self.cal_role = {f"hold:{i}": 2 * n_test + i for i in range(n_hold)}
+        self.raw = self.raw_cal = raw
+        self.filtered = self.filtered_cal = filtered
+        self.labels = labels
+        self.n_holdout = n_hold
+
+
+_residuals = eqx.filter_jit(jax.vmap(fdi.diagnose, in_axes=(None, 0, 0)))
+
+
+@pytest.fixture(scope="module")
+def saved():
+    """The saved quick detector's residuals on fresh seeds of seed 0's registry: Table 4
+    sequences and fault-free runs past the `N_TEST` its training scored, hold-out runs
+    past its `n_holdout`, all of the calibration length (2070 samples)."""
+    det, _ = fdi.load_detector(SAVED)
+    rec = json.loads((SAVED / "train.json").read_text())
+    cfg = fdi.TrainConfig(**{k: tuple(tuple(x) if isinstance(x, list) else x for x in v)
+                             if isinstance(v, list) else v for k, v in rec["config"].items()})
+    assert rec["seed"] == 0 and cfg.calibration_samples == cfg.n_samples
+    sr = fdi.seed_roles(0)
+    healthy = mj.no_faults()
+    n_hold = SMALL.n_holdout
+    plan = ([(f"test:{j}", sr["table4"][N_TEST + j], fdi.table4_faults(cfg.dt), 0.0)
+             for j in range(N_TEST)]
+            + [(f"ff:{j}", sr["fault_free"][N_TEST + j], healthy, 0.0) for j in range(N_TEST)]
+            + [(f"hold:{i}", sr["holdout"][cfg.n_holdout + i], healthy, 0.0)
+               for i in range(n_hold)])
+    P = mj.EngineParams()
+    table = mj.calibrate_feedforward(P)
+    ctrl = mj.Controller(table, mj.controller_gains(cfg.controller, P, table))
+    tr = simulate_plan(P, ctrl, plan, cfg.n_samples, cfg)
+    d = _residuals(det, fdi.inputs_of(tr), tr.y_meas)
+    return Scored(det, cfg, np.asarray(d.raw), np.asarray(d.filtered), np.asarray(tr.label),
+                  N_TEST, n_hold)
+
+
 @jax.jit
 def _decide(raw, filtered, thresholds, clf, mu, iso_threshold):
     """Alarms and decisions from residuals already computed (one compile for every
@@ -58,7 +108,7 @@ def headline(tr, thresholds=None, classifier=None) -> dict:
     clf = det.classifier if classifier is None else classifier
     test = [tr.role[f"test:{j}"] for j in range(N_TEST)]
     ff = [tr.role[f"ff:{j}"] for j in range(N_TEST)]
-    hold = [tr.cal_role[f"hold:{i}"] for i in range(cfg.n_holdout)]
+    hold = [tr.cal_role[f"hold:{i}"] for i in range(getattr(tr, "n_holdout", cfg.n_holdout))]
     args = (th, clf, jnp.asarray(det.mu), jnp.asarray(det.isolation_threshold))
     a, d = (np.asarray(x) for x in _decide(jnp.asarray(tr.raw[test + ff]),
                                            jnp.asarray(tr.filtered[test + ff]), *args))
@@ -80,12 +130,12 @@ def headline(tr, thresholds=None, classifier=None) -> dict:
     }
 
 
-def violations(h: dict) -> list[str]:
+def violations(h: dict, max_far: float = MAX_FAR) -> list[str]:
     """The bounds `h` misses (empty: the check passes)."""
     out = []
     for k in ("far_fault_free", "far_holdout", "far_table4"):
-        if not h[k] <= MAX_FAR:
-            out.append(f"{k} {h[k]:.2e} > {MAX_FAR:g}")
+        if not h[k] <= max_far:
+            out.append(f"{k} {h[k]:.2e} > {max_far:g}")
     if not h["all_detected"] or not h["worst_delay_s"] <= MAX_DELAY_S:
         out.append(f"a fault missed or detected after {MAX_DELAY_S} s "
                    f"(worst {h['worst_delay_s']:.1f} s)")
@@ -111,6 +161,24 @@ def constant(clf, cls: int):
     return eqx.tree_at(lambda c: c.net, clf, out)
 
 
+def test_saved_detector_headline_on_fresh_seeds(saved):
+    h = headline(saved)
+    assert violations(h, saved.config.target_far) == [], h
+
+
+def test_a_broken_saved_detector_fails_the_headline(saved):
+    """The negative controls: halved bands alarm on fault-free data; a constant classifier
+    (any class) cannot isolate."""
+    far = saved.config.target_far
+    h = headline(saved, thresholds=halved(saved.detector.thresholds))
+    assert any(v.startswith("far_") for v in violations(h, far)), h
+    for cls in (1, 6):
+        h = headline(saved, classifier=constant(saved.detector.classifier, cls))
+        v = violations(h, far)
+        assert any(x.startswith(("fia", f"{h['isolated']} of 6")) for x in v), (cls, h)
+
+
+@pytest.mark.slow
 def test_headline_on_fresh_seeds(trained):
     h = headline(trained)
     assert violations(h) == [], h
@@ -122,6 +190,7 @@ def test_headline_on_fresh_seeds(trained):
     assert len(seeds) == len(set(seeds))
 
 
+@pytest.mark.slow
 def test_table5_is_scored_on_the_test_seeds(trained):
     """The model record's seeds are those of the runs it fitted, chose and scored on, and
     its Table 5 MAE (mean and worst) is the free run on the test seeds' noise-free outputs,
@@ -145,6 +214,7 @@ def test_table5_is_scored_on_the_test_seeds(trained):
     assert all(0 < v < 0.05 for v in info["mae_scaled"].values())
 
 
+@pytest.mark.slow
 def test_a_broken_detector_fails_the_headline(trained):
     """The negative controls: halved bands alarm on fault-free data; a constant classifier
     (any class) cannot isolate."""
@@ -156,6 +226,7 @@ def test_a_broken_detector_fails_the_headline(trained):
         assert any(x.startswith(("fia", f"{h['isolated']} of 6")) for x in v), (cls, h)
 
 
+@pytest.mark.slow
 def test_train_record_of_the_trained_detector(trained):
     """`mvem-fdi train`'s record of this detector: the keys it promises, the statement's
     run length, and the model's test seeds (the same record the command writes)."""

@@ -60,6 +60,7 @@ def test_intermittent_drift_offset_stuck_by_hand():
     assert lab[5] == 0 and lab[75] == 0
 
 
+@pytest.mark.slow  # three simulator paths compiled
 def test_new_shapes_in_the_simulators():
     """The open loop, the closed loop and the batched kernel read the new shapes alike:
     y_meas = y_true·(1 + f) + offset, or the stuck value (noise off)."""

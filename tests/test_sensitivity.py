@@ -65,6 +65,7 @@ def test_steady_outputs_reproduce_mvem_section8():
     np.testing.assert_allclose(inj, [4045.1, 0.9025, 293.00, 16.561], rtol=2e-4)
 
 
+@pytest.mark.slow  # Newton steady states at every difference
 def test_steady_signature_against_finite_differences(ctrl):
     angles = jnp.array([25.0, 50.0])
     S = signature_matrix_steady(P, angles, table=ctrl.table)

@@ -68,6 +68,7 @@ def _solve(solver, n, t1=2.0, y0=(1.2, -0.4)):
     return np.asarray(sol.ys[-1])
 
 
+@pytest.mark.slow  # six step counts, each its own compile
 def test_fourth_order_on_a_smooth_problem():
     ref = solve_ivp(lambda t, y: np.asarray(_smooth_vf(t, jnp.asarray(y), None)), (0, 2.0),
                     [1.2, -0.4], method="DOP853", rtol=1e-13, atol=1e-15).y[:, -1]
@@ -194,7 +195,7 @@ def _worst(out, acc):
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
 def test_default_integrator_meets_the_contract_on_stiff_cases(stiff_reference, dtype):
     (th, off, faults), acc = stiff_reference
-    assert mj.Integrator().method == "fast" and mj.Integrator().substeps(0.1) == 10
+    assert mj.Integrator().method == "fast" and mj.Integrator().substeps(0.1) == 12
     out = _run(mj.Integrator(), _cast(P, dtype), _cast(CTRL, dtype), th.astype(dtype),
                off.astype(dtype), _cast(faults, dtype))
     assert out.y_meas.dtype == dtype and np.all(np.asarray(out.ok))
@@ -228,29 +229,42 @@ def test_equal_steps_miss_the_contract_that_graded_steps_meet(stiff_reference):
     assert max(_worst(rk4, one(acc, 4)).values()) > 1e-2
 
 
-def test_contract_after_a_35_degree_jump_to_wide_open_throttle():
-    """Default run's stiff check (the full set is marked slow): 55° → 90° for one sample
-    and held, float32 batched kernel against the adaptive float64 path."""
+def test_contract_after_jumps_to_wide_open_throttle():
+    """Default run's stiff check (the full set is marked slow), float32 batched kernel and
+    float64 per-scenario path against the adaptive float64 path: 55° → 90° for one sample
+    and held, and a tip-in from part load, 20° → 84.8° held at about 2200 rpm, where the
+    pressure settles just below ambient (with the exact Jacobian diagonal in the
+    exponential step, `KINK_MARGIN` 0, the fast path carried it to 1.7 bar, off by 0.68;
+    with 10 steps per sample it is off by 2.3e-3)."""
     n = 25
-    a = np.full(n, 55.0)
-    a[5] = 90.0
-    a[12:] = 90.0
-    th = jnp.asarray(a)[None]
-    off = jnp.zeros_like(th).at[:, 3:5].set(2e-4)
-    acc = jax.jit(lambda a, o: mj.simulate_closed_loop(
-        P, CTRL, a[0], fuel_offset_kg_s=o[0], integrator=mj.ACCURATE))(th, off)
+    a = np.full((2, n), 55.0)
+    a[0, 5] = 90.0
+    a[0, 12:] = 90.0
+    a[1] = 20.0
+    a[1, 6:] = 84.8
+    th = jnp.asarray(a)
+    off = jnp.zeros_like(th).at[0, 3:5].set(2e-4)
+    acc = jax.jit(jax.vmap(lambda a, o: mj.simulate_closed_loop(
+        P, CTRL, a, fuel_offset_kg_s=o, integrator=mj.ACCURATE)))(th, off)
+    assert np.all(np.asarray(acc.ok))
+    assert 1.0 < float(acc.state.p_i[1, -1]) < float(P.p_a)  # just below ambient
     f32 = jnp.float32
     out = mj.simulate_closed_loop_batch(_cast(P, f32), _cast(CTRL, f32), th.astype(f32),
                                         fuel_offset_kg_s=off.astype(f32))
-    assert bool(acc.ok) and bool(out.ok[0])
-    worst = _worst(jax.tree.map(lambda x: x[0] if x is not None else None, out), acc)
+    assert np.all(np.asarray(out.ok))
+    worst = _worst(out, acc)
     assert max(worst.values()) < 1e-3, worst
+    fast = jax.jit(jax.vmap(lambda a, o: mj.simulate_closed_loop(
+        P, CTRL, a, fuel_offset_kg_s=o)))(th, off)
+    states = lambda tr: np.stack([np.asarray(x) for x in jax.tree.leaves(tr.state)], -1)
+    rel = np.abs(states(fast) - states(acc)) / np.abs(states(acc))
+    assert rel.max() < 1e-3, rel.max(axis=(0, 1))
 
 
 def test_integrator_configuration():
     assert mj.Integrator(method="rk4").substeps(0.1) == 40
     steps = mj.Integrator().step_sizes(0.1)
-    assert len(steps) == 10 and sum(steps) == pytest.approx(0.1, rel=1e-14)
+    assert len(steps) == 12 and sum(steps) == pytest.approx(0.1, rel=1e-14)
     np.testing.assert_allclose(np.array(steps[1:]) / np.array(steps[:-1]), 1.2, rtol=1e-12)
     assert set(mj.Integrator(method="rk4").step_sizes(0.1)) == {0.1 / 40}
     assert isinstance(mj.Integrator().solver(), ExpRK4)
