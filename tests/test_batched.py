@@ -75,6 +75,7 @@ def reference():
     return (th, off, faults), acc
 
 
+@pytest.mark.slow  # an adaptive reference of its own; the default run's check is test_solver's
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
 def test_accuracy_contract_against_adaptive_reference(reference, dtype):
     """Default settings within 1e-3 relative of the adaptive Diffrax path on every output

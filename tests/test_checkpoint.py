@@ -144,6 +144,7 @@ def _rbf_problem(n):
     return model, u, tr.y_meas
 
 
+@pytest.mark.slow  # three gradient compiles of the free run
 def test_rbf_free_run_gradient_all_params_checkpointed_equals_plain_and_fd():
     model, u, y = _rbf_problem(120)
     params, static = eqx.partition(model.net, eqx.is_inexact_array)

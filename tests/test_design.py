@@ -108,6 +108,7 @@ def test_roc_search_beats_the_fixed_design_on_held_out_data():
     assert len(res.grid) == 7 * 3
 
 
+@pytest.mark.slow  # the surrogate's gradient compile and its differences
 def test_surrogate_gradient_matches_finite_differences():
     d = _planted(n_free=2, n_faulty=3)
     centre, half = jnp.asarray([0.0, 0.003, 0.0]), jnp.asarray([0.012, 0.012, 0.012])

@@ -161,6 +161,7 @@ def test_rows_inputs_and_start():
     assert np.all(np.asarray(tr.label) == 0)
 
 
+@pytest.mark.slow  # its own jit(vmap) compile; the default run vmaps the closed loop in test_solver
 def test_jit_vmap_over_traces_and_faults():
     """One `jit(vmap)` over traces and faults together: the row with the plain run's
     inputs and a zero fault equals the plain run; a leak row lowers the pressure."""
@@ -216,8 +217,8 @@ def test_grad_wrt_parameter_matches_finite_differences():
     np.testing.assert_allclose(float(g), float(fd), rtol=1e-5)
 
 
-@pytest.mark.slow  # a second derivative compile of the solve; the default run's forward-mode
-# check through the rollout and the steady start is test_fit's Jacobian
+@pytest.mark.slow  # a second derivative compile of the solve; the default run's derivative
+# check through the rollout is the reverse-mode one above
 def test_forward_mode_through_the_steady_start_matches_finite_differences():
     """Forward mode through the steady start (implicit differentiation of the root)."""
     a, u = _ras(20)

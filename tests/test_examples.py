@@ -16,10 +16,11 @@ def test_there_are_examples():
     assert len(SCRIPTS) >= 3
 
 
-# the two that train a model run in the slow set (about a minute each on 2 busy cores), and
-# so do the grad and vmap examples (their APIs are tested by test_engine/test_closed_loop);
-# the closed loop with a fault runs by default
-_SLOW = {"train_rbf.py", "small_sweep.py", "grad_parameter.py", "vmap_schedules.py"}
+# every example runs in the slow set: the two that train a model take about a minute each
+# on 2 busy cores, the others 10-20 s of compiles each (their APIs are tested by
+# test_engine and test_closed_loop in the default run)
+_SLOW = {"train_rbf.py", "small_sweep.py", "grad_parameter.py", "vmap_schedules.py",
+         "closed_loop_fault.py"}
 
 
 @pytest.mark.parametrize("script", [pytest.param(s, marks=pytest.mark.slow) if s.name in _SLOW

@@ -38,6 +38,7 @@ def throttle():
                                         hold_min_samples=15, hold_max_samples=40)
 
 
+@pytest.mark.slow  # two closed-loop compiles
 def test_forward_rollout_matches_library_closed_loop(ctrl, throttle):
     faults = mj.make_faults({"afr_sensor": (0.2, 3.95, 8.95), "air_leak": (0.1, 6.95, 12.0),
                              "injector": (-0.15, 9.95, np.inf)})
