@@ -50,6 +50,7 @@ def test_direction_features_generalise_to_large_magnitudes():
     np.testing.assert_allclose(dirn.feature_scale, np.std(train[0][train[1] == 0], axis=0))
 
 
+@pytest.mark.slow  # a classifier trained on closed-loop runs
 def test_detector_with_direction_classifier_round_trips(tmp_path):
     rng = np.random.default_rng(1)
     u = rng.uniform(size=(120, 2))

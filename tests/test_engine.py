@@ -203,6 +203,7 @@ def test_sensor_faults_and_noise():
     assert abs(np.corrcoef(e1, e3)[0, 1]) < 4 / np.sqrt(e1.size)
 
 
+@pytest.mark.slow  # a reverse-mode compile of the solve and the steady start
 def test_grad_wrt_parameter_matches_finite_differences():
     a, u = _ras(20)
 
@@ -217,8 +218,7 @@ def test_grad_wrt_parameter_matches_finite_differences():
     np.testing.assert_allclose(float(g), float(fd), rtol=1e-5)
 
 
-@pytest.mark.slow  # a second derivative compile of the solve; the default run's derivative
-# check through the rollout is the reverse-mode one above
+@pytest.mark.slow  # a second derivative compile of the solve
 def test_forward_mode_through_the_steady_start_matches_finite_differences():
     """Forward mode through the steady start (implicit differentiation of the root)."""
     a, u = _ras(20)

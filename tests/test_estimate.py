@@ -38,8 +38,10 @@ def replay():
     return replay_carries(P, CTRL, _throttle())
 
 
-CASES = [("pressure_sensor", 0.15), ("afr_sensor", -0.1), ("air_leak", 0.1),
-         ("injector", -0.15)]
+# one case by default; each further fault name compiles its own estimator (slow set)
+CASES = [("pressure_sensor", 0.15)] + [pytest.param(*c, marks=pytest.mark.slow) for c in
+                                       (("afr_sensor", -0.1), ("air_leak", 0.1),
+                                        ("injector", -0.15))]
 
 
 @pytest.mark.parametrize("name,mag", CASES)

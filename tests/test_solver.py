@@ -142,7 +142,8 @@ def test_mvem_jacobian_diagonal_against_jacfwd(options):
 
 def _stiff_cases(n=60):
     """One-sample and held throttle jumps of 35° (25↔60, 55↔90, 20↔55), 20→15°, a
-    constant 90° and 90°↔55°; fuel excitation; a fault switching on and off."""
+    constant 90°, 90°↔55° and a 20° → 84.8° tip-in; fuel excitation; a fault switching
+    on and off."""
     traces = []
     for lo, hi in ((25, 60), (55, 90), (20, 55)):
         a = np.full(n, float(lo))
@@ -157,6 +158,9 @@ def _stiff_cases(n=60):
     traces.append(np.full(n, 90.0))
     a = np.full(n, 90.0)
     a[15:35] = 55.0
+    traces.append(a)
+    a = np.full(n, 20.0)  # a tip-in from part load to wide-open throttle, held
+    a[6:] = 84.8
     traces.append(a)
     th = jnp.asarray(np.stack(traces))
     off = jnp.zeros_like(th).at[:, 5:8].set(2e-4)
@@ -230,10 +234,10 @@ def test_equal_steps_miss_the_contract_that_graded_steps_meet(stiff_reference):
 
 
 def test_contract_after_jumps_to_wide_open_throttle():
-    """Default run's stiff check (the full set is marked slow), float32 batched kernel and
-    float64 per-scenario path against the adaptive float64 path: 55° → 90° for one sample
-    and held, and a tip-in from part load, 20° → 84.8° held at about 2200 rpm, where the
-    pressure settles just below ambient (with the exact Jacobian diagonal in the
+    """Default run's stiff check (the full set, with the per-scenario path, is marked
+    slow): the float32 batched kernel against the adaptive float64 path, 55° → 90° for one
+    sample and held, and a tip-in from part load, 20° → 84.8° held at about 2200 rpm, where
+    the pressure settles just below ambient (with the exact Jacobian diagonal in the
     exponential step, `KINK_MARGIN` 0, the fast path carried it to 1.7 bar, off by 0.68;
     with 10 steps per sample it is off by 2.3e-3)."""
     n = 25
@@ -254,11 +258,6 @@ def test_contract_after_jumps_to_wide_open_throttle():
     assert np.all(np.asarray(out.ok))
     worst = _worst(out, acc)
     assert max(worst.values()) < 1e-3, worst
-    fast = jax.jit(jax.vmap(lambda a, o: mj.simulate_closed_loop(
-        P, CTRL, a, fuel_offset_kg_s=o)))(th, off)
-    states = lambda tr: np.stack([np.asarray(x) for x in jax.tree.leaves(tr.state)], -1)
-    rel = np.abs(states(fast) - states(acc)) / np.abs(states(acc))
-    assert rel.max() < 1e-3, rel.max(axis=(0, 1))
 
 
 def test_integrator_configuration():
