@@ -22,6 +22,7 @@ from test_train_command import SAVED, _check_record
 import fdi
 import mvem_jax as mj
 from fdi._training._plans import simulate_plan
+from fdi._training._train import _residuals_io
 from fdi.commands.train import train_record
 
 # the target 2e-3 needs n >= 499 calibration runs (per run: P(any false alarm) <= 1/500);
@@ -57,10 +58,7 @@ class Scored:
         self.raw = self.raw_cal = raw
         self.filtered = self.filtered_cal = filtered
         self.labels = labels
-        self.n_holdout = n_hold
 
-
-_residuals = eqx.filter_jit(jax.vmap(fdi.diagnose, in_axes=(None, 0, 0)))
 
 
 @pytest.fixture(scope="module")
@@ -85,9 +83,8 @@ def saved():
     table = mj.calibrate_feedforward(P)
     ctrl = mj.Controller(table, mj.controller_gains(cfg.controller, P, table))
     tr = simulate_plan(P, ctrl, plan, cfg.n_samples, cfg)
-    d = _residuals(det, fdi.inputs_of(tr), tr.y_meas)
-    return Scored(det, cfg, np.asarray(d.raw), np.asarray(d.filtered), np.asarray(tr.label),
-                  N_TEST, n_hold)
+    raw, filtered = _residuals_io(det, fdi.inputs_of(tr), tr.y_meas)
+    return Scored(det, cfg, raw, filtered, np.asarray(tr.label), N_TEST, n_hold)
 
 
 @jax.jit
@@ -108,7 +105,7 @@ def headline(tr, thresholds=None, classifier=None) -> dict:
     clf = det.classifier if classifier is None else classifier
     test = [tr.role[f"test:{j}"] for j in range(N_TEST)]
     ff = [tr.role[f"ff:{j}"] for j in range(N_TEST)]
-    hold = [tr.cal_role[f"hold:{i}"] for i in range(getattr(tr, "n_holdout", cfg.n_holdout))]
+    hold = [i for r, i in tr.cal_role.items() if r.startswith("hold:")]
     args = (th, clf, jnp.asarray(det.mu), jnp.asarray(det.isolation_threshold))
     a, d = (np.asarray(x) for x in _decide(jnp.asarray(tr.raw[test + ff]),
                                            jnp.asarray(tr.filtered[test + ff]), *args))
