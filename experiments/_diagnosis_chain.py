@@ -62,14 +62,13 @@ def alarm_episodes(alarm, quiet: int = QUIET) -> list[tuple[int, int]]:
         raise ValueError(f"alarm must be an (N,) array; got {a.shape}")
     if not (isinstance(quiet, int) and quiet >= 1):
         raise ValueError(f"quiet must be an int >= 1, got {quiet!r}")
-    edges = np.diff(np.r_[0, a.astype(int), 0])
-    out: list[list[int]] = []
-    for lo, hi in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):
-        if out and lo - out[-1][1] < quiet:
-            out[-1][1] = int(hi)
-        else:
-            out.append([int(lo), int(hi)])
-    return [(lo, hi) for lo, hi in out]
+    import fdi
+
+    # the log's events on a time axis in samples (dt = 1): gaps under `quiet` are merged
+    n = a.size
+    events = fdi.log_events(a, np.zeros(n, int), np.arange(n, dtype=float), 1.0,
+                            merge_gap_s=float(quiet))
+    return [(e.start, e.stop) for e in events]
 
 
 def decide(decision, k_a: int, window: int = WINDOW) -> int:
