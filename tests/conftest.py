@@ -13,13 +13,18 @@
   A program compiled by one test is then not compiled again by another, and a fresh run
   never reuses an earlier run's cache. Set `MVEM_FDI_CACHE` yourself to keep one (or
   to `off`).
+- with `MVEM_FDI_CRASH_REPORT=FILE`, the run writes to FILE which tests took their
+  pytest-xdist worker down with them (a native crash) and which failed otherwise, so that
+  `.ci/rerun_crashed.py` can run the crashed ones again, each in a fresh interpreter.
 """
 
+import json
 import os
 import shutil
 import tempfile
 
 import jax
+import pytest
 
 jax.config.update("jax_enable_x64", True)
 
@@ -34,7 +39,30 @@ if _CACHE.lower() not in ("off", "0", "none", ""):
 jax.devices()  # the backend starts now (module docstring)
 
 
+_CRASHED: list[str] = []
+_FAILED: set[str] = set()
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_handlecrashitem(crashitem, report, sched):
+    """pytest-xdist's controller: the test a worker was running when it died."""
+    _CRASHED.append(crashitem)
+
+
+def pytest_runtest_logreport(report):
+    if report.failed:
+        _FAILED.add(report.nodeid)
+
+
 def pytest_sessionfinish(session, exitstatus):
-    """The process that made this run's cache folder removes it."""
-    if _OWNED and not hasattr(session.config, "workerinput"):
+    """The controller (or a run without workers) writes the crash report; the process
+    that made this run's cache folder removes it."""
+    if hasattr(session.config, "workerinput"):
+        return
+    path = os.environ.get("MVEM_FDI_CRASH_REPORT")
+    if path:
+        with open(path, "w") as f:
+            json.dump({"exitstatus": int(exitstatus), "crashed": sorted(set(_CRASHED)),
+                       "failed": sorted(_FAILED - set(_CRASHED))}, f, indent=1)
+    if _OWNED:
         shutil.rmtree(_CACHE, ignore_errors=True)

@@ -7,9 +7,6 @@ library rollout is called with the same argument structure as in test_estimate.p
 (array noise, a key), so the two files share its compiled form.
 """
 
-import os
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -121,22 +118,8 @@ def _toy_detector():
     return fdi.Detector(model, fdi.Thresholds.symmetric(jnp.ones(4)), None, 0.9)
 
 
-_OWN_PROCESS = "MVEM_FDI_TEST_OWN_PROCESS"
-
-
 @pytest.mark.slow  # the forward-mode trajectory and its differences (~20 s)
 def test_trajectory_signature_against_finite_differences(ctrl, throttle):
-    if os.environ.get(_OWN_PROCESS) != "1":
-        # in a fresh interpreter of its own: its forward-mode program is the largest compile
-        # of the slow set, and a native crash in XLA's compiler there once took a
-        # long-lived test worker down with it (a crash here still fails the test)
-        name = "test_trajectory_signature_against_finite_differences"
-        r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:xdist", "-o",
-                            "addopts=", "-m", "slow", f"{__file__}::{name}"],
-                           env=dict(os.environ, **{_OWN_PROCESS: "1"}), capture_output=True,
-                           text=True, timeout=900)
-        assert r.returncode == 0 and "1 passed" in r.stdout, r.stdout[-4000:] + r.stderr[-2000:]
-        return
     # autodiff through the forward-mode loop against central differences through the
     # library's own closed loop (`simulate_closed_loop`) and detector (`diagnose`)
     det = _toy_detector()
