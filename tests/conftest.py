@@ -13,6 +13,14 @@
   A program compiled by one test is then not compiled again by another, and a fresh run
   never reuses an earlier run's cache. Set `MVEM_FDI_CACHE` yourself to keep one (or
   to `off`).
+- XLA's quick compile for the run (`MVEM_FDI_TEST_COMPILE=quick`, the default): LLVM at
+  optimisation level 0, XLA's older loop emitters for fused CPU kernels, none of LLVM's
+  expensive passes, added to `XLA_FLAGS` (where the user's own flags name none of them)
+  and so inherited by the workers and the command-line subprocesses. Compiling is most of
+  the default run's time, and these programs compile in half the time; they compute the
+  same operations, rounded alike to within an ulp where XLA fuses them otherwise. The
+  slow set in `.ci/run` runs with `MVEM_FDI_TEST_COMPILE=optimised`, XLA's own defaults,
+  which is what users run;
 - with `MVEM_FDI_CRASH_REPORT=FILE`, the run writes to FILE which tests took their
   pytest-xdist worker down with them (a native crash) and which failed otherwise, so that
   `.ci/rerun_crashed.py` can run the crashed ones again, each in a fresh interpreter.
@@ -25,6 +33,18 @@ import tempfile
 
 import jax
 import pytest
+
+_QUICK_COMPILE = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false",
+                  "--xla_llvm_disable_expensive_passes=true")
+_COMPILE = os.environ.get("MVEM_FDI_TEST_COMPILE", "quick")
+if _COMPILE not in ("quick", "optimised"):
+    raise ValueError(f"MVEM_FDI_TEST_COMPILE must be 'quick' or 'optimised', got {_COMPILE!r}")
+if _COMPILE == "quick":
+    _flags = os.environ.get("XLA_FLAGS", "")
+    os.environ["XLA_FLAGS"] = " ".join(
+        [_flags] + [f for f in _QUICK_COMPILE if f.split("=")[0] not in _flags]).strip()
+# (XLA reads XLA_FLAGS when the backend starts, at `jax.devices()` below)
+
 
 jax.config.update("jax_enable_x64", True)
 

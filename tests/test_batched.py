@@ -1,6 +1,6 @@
 """The batched sweep kernel `mvem_jax._batched.simulate_closed_loop_batch` against the
 per-scenario closed loop (fast path: to rounding) and the adaptive reference (the
-accuracy contract of mvem.md section 11), sharded against unsharded, bad inputs."""
+accuracy contract of docs/engine.md section 11), sharded against unsharded, bad inputs."""
 
 import os
 import subprocess

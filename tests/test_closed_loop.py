@@ -1,4 +1,4 @@
-"""The closed loop (FF table + discrete PID) against the model itself and mvem.md 7-9."""
+"""The closed loop (FF table + discrete PID) against the model itself and docs/engine.md 7-9."""
 
 import jax
 import jax.numpy as jnp
@@ -34,7 +34,7 @@ def test_ff_only_steady_afr_is_exact():
 
 
 def test_staircase_settling_band_matches_feedforward_only():
-    """The paper's PID is weak (mvem.md 9): the step-end AFR equals the FF-only loop to a
+    """The paper's PID is weak (docs/engine.md 9): the step-end AFR equals the FF-only loop to a
     few hundredths, and both lie in the band that the table error and the unsettled speed
     explain, computed here from the model: the FF-only steady AFR of the Table-2 table."""
     paper = mj.Controller(mj.paper_table(), mj.PAPER_GAINS)
@@ -60,12 +60,12 @@ def test_pid_sign_moves_afr_towards_setpoint():
     afr0 = float(start.y_meas[-1, 3])
     assert float(right.y_meas[-1, 3]) > afr0 + 5e-3
     assert float(wrong.y_meas[-1, 3]) < afr0 - 5e-3
-    # the PID share of the fuel stays tiny (mvem.md 9: <= 0.2 %)
+    # the PID share of the fuel stays tiny (docs/engine.md 9: <= 0.2 %)
     share = np.abs(np.asarray(right.controller.p + right.controller.i + right.controller.d))
     assert np.max(share / np.asarray(right.fuel_kg_s)) < 0.01
 
 
-# mvem.md section 8 directions of the *measured* outputs (speed, p, T, AFR) at 40 deg
+# docs/engine.md section 8 directions of the *measured* outputs (speed, p, T, AFR) at 40 deg
 DIRECTIONS = {
     "speed_sensor": (+1, 0, 0, 0), "pressure_sensor": (0, +1, 0, 0),
     "temperature_sensor": (0, 0, +1, 0), "afr_sensor": (0, 0, 0, +1),
@@ -91,7 +91,7 @@ def test_fault_directions_closed_loop(fault):
         idx = ["speed_sensor", "pressure_sensor", "temperature_sensor", "afr_sensor"].index(fault)
         ratio = float(tr.y_meas[k, idx] / tr.y_true[k, idx])
         np.testing.assert_allclose(ratio, 1 + mj.PAPER_MAGNITUDES[fault], rtol=1e-12)
-        if fault != "afr_sensor":  # only the AFR sensor feeds back (mvem.md 8)
+        if fault != "afr_sensor":  # only the AFR sensor feeds back (docs/engine.md 8)
             assert np.max(np.abs(d_true)) < 1e-9
         else:  # the PID adds fuel against the lean reading: the true AFR goes rich
             assert d_true[3] < 0

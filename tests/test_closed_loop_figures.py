@@ -50,14 +50,14 @@ def test_staircase_step_ends(run):
     for gains in ("paper", "tuned"):
         afr = np.asarray(s["step_end_afr"][gains])
         assert afr.shape == (9,)
-        # near stoichiometric at every step end (mvem.md 9: 14.4-14.7 with the paper PID)
+        # near stoichiometric at every step end (docs/engine.md 9: 14.4-14.7 with the paper PID)
         assert np.all(np.abs(afr - SETPOINT) < 0.3), (gains, afr)
 
 
 def test_empty_film_peak(run):
     _, s = run
     assert 37.0 <= s["empty_film_peak_pct"] <= 39.0
-    # mvem.md 7: AFR(0+) = AFR_ss/(1 - X), at the first sample
+    # docs/engine.md 7: AFR(0+) = AFR_ss/(1 - X), at the first sample
     assert s["empty_film_peak_pct"] == pytest.approx(s["empty_film_peak_expected_pct"], abs=0.05)
     assert s["empty_film_peak_time_s"] == 0.0
 

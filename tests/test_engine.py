@@ -1,4 +1,4 @@
-"""The engine against mvem.md: steady states (sections 5, 8), the open-loop step
+"""The engine against docs/engine.md: steady states (sections 5, 8), the open-loop step
 (section 7), an independent SciPy reference, fast vs accurate, jit/vmap/grad."""
 
 import jax
@@ -13,7 +13,7 @@ from fdi.commands.bench._numpy_mvem import rhs_scalar as ref_rhs_scalar
 
 P = mj.EngineParams()
 
-# mvem.md section 5: alpha, n [rpm], p_i [bar], fuel [kg/s] (AFR 14.7)
+# docs/engine.md section 5: alpha, n [rpm], p_i [bar], fuel [kg/s] (AFR 14.7)
 SECTION5 = [
     (20, 2203.7, 0.4149, 0.0006227), (25, 3171.1, 0.5917, 0.0013591),
     (30, 3745.5, 0.7295, 0.0020315), (35, 4083.9, 0.8272, 0.0025447),
@@ -21,7 +21,7 @@ SECTION5 = [
     (50, 4456.1, 0.9575, 0.0032563), (55, 4496.6, 0.9738, 0.0033464),
     (60, 4522.3, 0.9845, 0.0034055),
 ]
-# mvem.md section 8: measured signatures at 40 deg with the Table-2 fuel.
+# docs/engine.md section 8: measured signatures at 40 deg with the Table-2 fuel.
 SECTION8 = {
     None: (4279.3, 0.8913, 293.00, 14.692),
     "speed_sensor": (4707.2, 0.8913, 293.00, 14.692),
@@ -90,7 +90,7 @@ def _step_trace(dt, t_end=4.0):
 
 
 def test_open_loop_step_section7():
-    """The 20->25 deg step of mvem.md section 7 (exact delays there, lag here): within the
+    """The 20->25 deg step of docs/engine.md section 7 (exact delays there, lag here): within the
     lag-versus-exact differences listed (7 rpm, 5e-4 bar, 0.06 K, 0.03 AFR)."""
     t, a, u = _step_trace(0.05)
     tr = mj.simulate(P, a, u, dt=0.05, integrator=mj.ACCURATE)
@@ -193,8 +193,9 @@ def test_sensor_faults_and_noise():
     rel = np.asarray(n1.y_meas / n1.y_true - 1)
     assert 0.005 < rel.std() < 0.015
     # noise acts on the sensors only: the engine's own outputs equal a noise-free run's
+    # (to the rounding of two programs compiled apart; the noise is 1e-2)
     clean = mj.simulate(P, a, u)
-    np.testing.assert_array_equal(np.asarray(n1.y_true), np.asarray(clean.y_true))
+    np.testing.assert_allclose(np.asarray(n1.y_true), np.asarray(clean.y_true), rtol=1e-14)
     assert np.all(np.asarray(n1.y_meas) != np.asarray(clean.y_meas))
     # and the relative errors are N(0, 0.01²) draws: the eps of a second key are independent
     n3 = mj.simulate(P, a, u, noise=0.01, key=jax.random.key(2))

@@ -1,6 +1,6 @@
 """Fault-signature matrices: the forward-mode closed loop against the library's,
 the steady and trajectory Jacobians against central finite differences, the physics of
-the steady signatures (mvem.md section 8), and the named errors.
+the steady signatures (docs/engine.md section 8), and the named errors.
 
 Compile time dominates: every closed-loop test shares one 150-sample schedule, and the
 library rollout is called with the same argument structure as in test_estimate.py
@@ -59,7 +59,7 @@ def test_forward_rollout_matches_library_closed_loop(ctrl, throttle):
 
 
 def test_steady_outputs_reproduce_mvem_section8():
-    # mvem.md section 8, 40°, open loop with the Table-2 fuel
+    # docs/engine.md section 8, 40°, open loop with the Table-2 fuel
     fuel = mj.PAPER_TABLE2_FUEL[4]
     leak = steady_outputs(P, 40.0, jnp.zeros(6).at[4].set(0.10), fuel_kg_s=fuel)
     inj = steady_outputs(P, 40.0, jnp.zeros(6).at[5].set(-0.15), fuel_kg_s=fuel)

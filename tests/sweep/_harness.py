@@ -147,7 +147,8 @@ def spawn(args, out_log, devices=1):
     the file `out_log`: `(process, log)`."""
     env = dict(os.environ, MVEM_FDI_CACHE="off", JAX_PLATFORMS="cpu")
     # an explicit count: the command line's default is one device per core
-    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") +
+                        f" --xla_force_host_platform_device_count={devices}").strip()
     log = open(out_log, "w")
     return subprocess.Popen([sys.executable, "-m", "fdi.commands", "sweep", *args], cwd=ROOT,
                             env=env, stdout=log, stderr=subprocess.STDOUT), log
