@@ -10,6 +10,7 @@ again), on seeds of its registry's test and hold-out ranges past those its train
 used or scored. Slow: a detector trained small here (`SMALL`, `fdi.train_detector`) on
 its own fresh seeds, with the model record and `train`'s record of it."""
 
+import functools
 import json
 
 import equinox as eqx
@@ -68,8 +69,7 @@ def saved():
     past its `n_holdout`, all of the calibration length (2070 samples)."""
     det, _ = fdi.load_detector(SAVED)
     rec = json.loads((SAVED / "train.json").read_text())
-    cfg = fdi.TrainConfig(**{k: tuple(tuple(x) if isinstance(x, list) else x for x in v)
-                             if isinstance(v, list) else v for k, v in rec["config"].items()})
+    cfg = fdi.TrainConfig.from_dict(rec["config"])
     assert rec["seed"] == 0 and cfg.calibration_samples == cfg.n_samples
     sr = fdi.seed_roles(0)
     healthy = mj.no_faults()
@@ -87,12 +87,12 @@ def saved():
     return Scored(det, cfg, raw, filtered, np.asarray(tr.label), N_TEST, n_hold)
 
 
-@jax.jit
-def _decide(raw, filtered, thresholds, clf, mu, iso_threshold):
+@functools.partial(jax.jit, static_argnames="n_consecutive")
+def _decide(raw, filtered, thresholds, clf, mu, iso_threshold, n_consecutive):
     """Alarms and decisions from residuals already computed (one compile for every
     variant: the bands and the classifier are arguments)."""
     def one(e, f):
-        a = fdi.detect(f, thresholds, SMALL.n_consecutive).alarm
+        a = fdi.detect(f, thresholds, n_consecutive).alarm
         return a, fdi.isolate(fdi.classify(clf, e), a, mu=mu, threshold=iso_threshold).decision
 
     return jax.vmap(one)(raw, filtered)
@@ -106,7 +106,8 @@ def headline(tr, thresholds=None, classifier=None) -> dict:
     test = [tr.role[f"test:{j}"] for j in range(N_TEST)]
     ff = [tr.role[f"ff:{j}"] for j in range(N_TEST)]
     hold = [i for r, i in tr.cal_role.items() if r.startswith("hold:")]
-    args = (th, clf, jnp.asarray(det.mu), jnp.asarray(det.isolation_threshold))
+    args = (th, clf, jnp.asarray(det.mu), jnp.asarray(det.isolation_threshold),
+            det.n_consecutive)
     a, d = (np.asarray(x) for x in _decide(jnp.asarray(tr.raw[test + ff]),
                                            jnp.asarray(tr.filtered[test + ff]), *args))
     a_hold, _ = _decide(jnp.asarray(tr.raw_cal[hold]), jnp.asarray(tr.filtered_cal[hold]),

@@ -4,6 +4,7 @@ slow one trains it again and checks that the two agree."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -40,6 +41,21 @@ def test_saved_record_and_detector_meta():
     assert meta["dt"] == rec["dt"] and meta["band_calibration"] == rec["band_calibration"]
     np.testing.assert_allclose(np.asarray(det.thresholds.lower),
                                rec["band_calibration"]["thresholds_lower"], rtol=1e-15)
+
+
+def test_config_from_its_record():
+    """`TrainConfig.from_dict` inverts `dataclasses.asdict` through JSON (the saved
+    quick config is the library's quick one; nested tuples come back as tuples)."""
+    for cfg in (fdi.TrainConfig(), fdi.TrainConfig.quick(),
+                fdi.TrainConfig(free_run_horizons=(50, None), free_run_output_weights=(1.0,) * 4)):
+        back = fdi.TrainConfig.from_dict(json.loads(json.dumps(dataclasses.asdict(cfg))))
+        assert back == cfg and isinstance(back.model_candidates[0], tuple)
+    rec = json.loads((SAVED / "train.json").read_text())
+    assert fdi.TrainConfig.from_dict(rec["config"]) == fdi.TrainConfig.quick()
+    with pytest.raises(ValueError, match="unknown TrainConfig field.*hiden.*allowed: .*hidden"):
+        fdi.TrainConfig.from_dict({"hiden": 5})
+    with pytest.raises(ValueError, match="band_rule must be"):
+        fdi.TrainConfig.from_dict({"band_rule": "max"})
 
 
 def test_bad_arguments(tmp_path, capsys):

@@ -112,6 +112,22 @@ class TrainConfig:
         return self.model_candidates[0][1]
 
     @classmethod
+    def from_dict(cls, record: dict) -> TrainConfig:
+        """The configuration that `dataclasses.asdict` gave `record` (as `train.json` and
+        `metrics.json` keep it, JSON's lists back to tuples); an unknown key is an error
+        that names it."""
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(record) - fields)
+        if unknown:
+            raise ValueError(f"record: unknown TrainConfig field(s) {', '.join(unknown)} "
+                             f"(allowed: {', '.join(sorted(fields))})")
+
+        def tup(v):
+            return tuple(tup(x) for x in v) if isinstance(v, list) else v
+
+        return cls(**{k: tup(v) for k, v in record.items()})
+
+    @classmethod
     def quick(cls) -> TrainConfig:
         """A smaller configuration for smoke runs (one model candidate, fewer classifiers
         and realisations)."""
