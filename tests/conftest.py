@@ -26,6 +26,7 @@
   `.ci/rerun_crashed.py` can run the crashed ones again, each in a fresh interpreter.
 """
 
+import gc
 import json
 import os
 import shutil
@@ -57,6 +58,31 @@ if _CACHE.lower() not in ("off", "0", "none", ""):
     jax.config.update("jax_compilation_cache_dir", _CACHE)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.devices()  # the backend starts now (module docstring)
+
+
+def _map_count() -> tuple[int, int] | None:
+    """This process's memory mappings, and the kernel's limit on them (None off Linux)."""
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            n = sum(1 for _ in f)
+        with open("/proc/sys/vm/max_map_count") as f:
+            return n, int(f.read())
+    except (OSError, ValueError):
+        return None
+
+
+def pytest_runtest_teardown(item, nextitem):
+    """At the end of a test file, drop JAX's compiled programs when this process holds
+    more than half the memory mappings the kernel allows it. Every compiled CPU program
+    keeps a few mappings while its cache entry lives; a worker that runs the whole slow
+    set compiles tens of thousands of programs, and at the kernel's limit (65530 by
+    default) the next compile dies inside XLA (an abort or a segfault)."""
+    if nextitem is not None and nextitem.path == item.path:
+        return
+    counts = _map_count()
+    if counts is not None and counts[0] > counts[1] // 2:
+        jax.clear_caches()
+        gc.collect()
 
 
 _CRASHED: list[str] = []

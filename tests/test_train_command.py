@@ -72,5 +72,17 @@ def test_train_quick_writes_the_record(tmp_path, capsys):
     _check_record(rec)
     det, _ = fdi.load_detector(out)
     ref, _ = fdi.load_detector(SAVED)
+    saved = json.loads((SAVED / "train.json").read_text())
+    # the same choices from the same seeds...
+    assert rec["config"] == saved["config"] and rec["data_roles"] == saved["data_roles"]
+    for key in ("spec", "width_scale", "training", "test_seeds", "selection_seeds"):
+        assert rec["model_selection"][key] == saved["model_selection"][key], key
+    assert rec["classifier_selection"]["chosen"] == saved["classifier_selection"]["chosen"]
+    # ...and the same numbers to what XLA's code for another CPU makes of them: the LM fit
+    # through the free run carries the last bits of the CPU's vector code into the model,
+    # and the bands follow (2.3 % apart at most between two x86-64 machines, each
+    # bit-for-bit repeatable on its own)
     np.testing.assert_allclose(np.asarray(det.thresholds.upper),
-                               np.asarray(ref.thresholds.upper), rtol=1e-9)
+                               np.asarray(ref.thresholds.upper), rtol=0.05)
+    for name, v in rec["model_selection"]["mae_scaled"].items():
+        assert v == pytest.approx(saved["model_selection"]["mae_scaled"][name], rel=0.1), name
