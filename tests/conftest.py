@@ -73,15 +73,16 @@ def _map_count() -> tuple[int, int] | None:
 
 def pytest_runtest_teardown(item, nextitem):
     """At the end of a test file, drop JAX's compiled programs when this process holds
-    more than a quarter of the memory mappings the kernel allows it. Every compiled CPU
+    more than a third of the memory mappings the kernel allows it. Every compiled CPU
     program keeps a few mappings while its cache entry lives; a worker that runs the
     whole slow set compiles tens of thousands of programs, and at the kernel's limit
     (65530 by default) the next compile dies inside XLA (an abort or a segfault). One
-    slow file has been seen to add more than 10 000 mappings, hence the margin."""
+    slow file has been seen to add more than 10 000 mappings, hence the margin; the
+    default run's workers stay below 18 000 and never drop them."""
     if nextitem is not None and nextitem.path == item.path:
         return
     counts = _map_count()
-    if counts is not None and counts[0] > counts[1] // 4:
+    if counts is not None and counts[0] > counts[1] // 3:
         jax.clear_caches()
         gc.collect()
 
