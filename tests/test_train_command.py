@@ -52,7 +52,8 @@ def test_config_from_its_record():
         assert back == cfg and isinstance(back.model_candidates[0], tuple)
     rec = json.loads((SAVED / "train.json").read_text())
     assert fdi.TrainConfig.from_dict(rec["config"]) == fdi.TrainConfig.quick()
-    with pytest.raises(ValueError, match="unknown TrainConfig field.*hiden.*allowed: .*hidden"):
+    with pytest.raises(ValueError, match="unknown TrainConfig field 'hiden'; did you mean "
+                                         "'hidden'.*allowed: .*hidden"):
         fdi.TrainConfig.from_dict({"hiden": 5})
     with pytest.raises(ValueError, match="band_rule must be"):
         fdi.TrainConfig.from_dict({"band_rule": "max"})

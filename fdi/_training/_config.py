@@ -7,6 +7,7 @@ import time
 
 import mvem_jax as mj
 
+from .._checks import did_you_mean
 from .._seeds import seed_roles
 
 # Magnitude factors (on Table 3's) of the classifier's training runs: both signs, never the
@@ -116,11 +117,11 @@ class TrainConfig:
         """The configuration that `dataclasses.asdict` gave `record` (as `train.json` and
         `metrics.json` keep it, JSON's lists back to tuples); an unknown key is an error
         that names it."""
-        fields = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(record) - fields)
-        if unknown:
-            raise ValueError(f"record: unknown TrainConfig field(s) {', '.join(unknown)} "
-                             f"(allowed: {', '.join(sorted(fields))})")
+        fields = sorted(f.name for f in dataclasses.fields(cls))
+        for key in record:
+            if key not in fields:
+                raise ValueError(f"record: unknown TrainConfig field {key!r}"
+                                 f"{did_you_mean(key, fields)} (allowed: {', '.join(fields)})")
 
         def tup(v):
             return tuple(tup(x) for x in v) if isinstance(v, list) else v
